@@ -1,0 +1,80 @@
+"""Choose a libLLVM that Dr.Jit's LLVM backend can use, before drjit is imported.
+
+Dr.Jit 1.5 emits ``llvm.minimum``/``llvm.maximum``; the x86 backend of LLVM <= 15 aborts on them
+("LLVM ERROR: Cannot select ... fminimum"). Dr.Jit reads ``DRJIT_LIBLLVM_PATH`` once, when it
+initialises, so the choice has to be made in ``os.environ`` before ``import drjit``.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import re
+import sys
+from collections.abc import Iterable, MutableMapping
+
+MIN_LLVM_MAJOR = 16
+ENV_VAR = "DRJIT_LIBLLVM_PATH"
+DEFAULT_DIRS = (
+    "/usr/lib/x86_64-linux-gnu",
+    "/usr/lib/aarch64-linux-gnu",
+    "/usr/lib64",
+    "/usr/lib",
+    "/usr/local/lib",
+)
+_NAME = re.compile(r"libLLVM[-.]?(\d+)(?:\.(\d+))?(?:\.(\d+))?(?:[a-z]*)?\.so(?:\.(\d+))?(?:\.(\d+))?(?:\.(\d+))?$")
+
+INSTALL_HINT = (
+    "apap_mi needs libLLVM >= {min} for Dr.Jit's llvm backend (LLVM 15 and older abort with "
+    "'Cannot select fminimum'). Install one, e.g. on Debian/Ubuntu: `sudo apt-get install libllvm19`, "
+    "or point {env} at a libLLVM.so of version >= {min}."
+).format(min=MIN_LLVM_MAJOR, env=ENV_VAR)
+
+
+class LLVMNotFoundError(ImportError):
+    """No libLLVM usable by Dr.Jit was found on this system."""
+
+
+def llvm_version(path: str) -> tuple[int, ...] | None:
+    """Version encoded in a libLLVM file name, e.g. ``libLLVM.so.19.1`` -> (19, 1)."""
+    m = _NAME.search(os.path.basename(path))
+    if m is None:
+        return None
+    parts = [int(g) for g in m.groups() if g is not None]
+    return tuple(parts) if parts else None
+
+
+def find_libllvm(dirs: Iterable[str] = DEFAULT_DIRS, min_major: int = MIN_LLVM_MAJOR) -> str | None:
+    """Newest libLLVM shared library with major version >= ``min_major`` in ``dirs``, or None."""
+    best: tuple[tuple[int, ...], str] | None = None
+    for d in dirs:
+        for path in glob.glob(os.path.join(d, "libLLVM*.so*")):
+            version = llvm_version(path)
+            if version is None or version[0] < min_major or not os.path.isfile(path):
+                continue
+            # Prefer the real file over symlinks of the same version (stable choice).
+            key = (version, 0 if os.path.islink(path) else 1)
+            if best is None or key > best[0]:
+                best = (key, os.path.realpath(path))
+    return None if best is None else best[1]
+
+
+def configure_libllvm(
+    environ: MutableMapping[str, str] = os.environ,
+    dirs: Iterable[str] = DEFAULT_DIRS,
+    platform: str = sys.platform,
+) -> str | None:
+    """Set ``DRJIT_LIBLLVM_PATH`` to the newest suitable libLLVM unless the user already set it.
+
+    Returns the path in use (None on platforms where Dr.Jit finds LLVM by itself). Raises
+    :class:`LLVMNotFoundError` with installation instructions on Linux when none is found.
+    """
+    if environ.get(ENV_VAR):
+        return environ[ENV_VAR]
+    if not platform.startswith("linux"):
+        return None
+    path = find_libllvm(dirs)
+    if path is None:
+        raise LLVMNotFoundError(INSTALL_HINT)
+    environ[ENV_VAR] = path
+    return path

@@ -1,0 +1,206 @@
+"""Differentiable Poisson solve from per-face Jacobians to vertices (paper Eqns. 2-4).
+
+    (L^T L + lambda K_a^T K_a) V = L^T G^T M J + lambda K_a^T T_a            (Eqn. 4)
+
+A (V x V) is assembled and factorised once per source mesh and anchor set; each solve and each
+backward pass is one triangular solve pair with that factor.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from apap_mi.geometry.mesh import MeshError, face_components
+from apap_mi.geometry.operators import flatten_jacobians, grad, jacobians, laplacian, mass
+
+
+class _ScipyFactor:
+    """Fallback factorisation (sparse LU) used when cholespy is unavailable or refuses A."""
+
+    def __init__(self, A: sp.spmatrix):
+        from scipy.sparse.linalg import splu
+
+        self._lu = splu(A.tocsc())
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self._lu.solve(b)
+
+
+class _CholespyFactor:
+    def __init__(self, A: sp.spmatrix):
+        from cholespy import CholeskySolverD, MatrixType
+
+        A = A.tocoo()
+        self._n = A.shape[0]
+        self._solver = CholeskySolverD(
+            self._n,
+            np.ascontiguousarray(A.row, dtype=np.int32),
+            np.ascontiguousarray(A.col, dtype=np.int32),
+            np.ascontiguousarray(A.data, dtype=np.float64),
+            MatrixType.COO,
+        )
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        x = np.empty_like(b)
+        self._solver.solve(b, x)
+        return x
+
+
+def _factorize(A: sp.spmatrix, backend: str):
+    if backend in ("auto", "cholespy"):
+        try:
+            return _CholespyFactor(A), "cholespy"
+        except Exception as exc:  # noqa: BLE001 - any refusal falls back, loudly
+            if backend == "cholespy":
+                raise
+            warnings.warn(f"cholespy could not factorise the Poisson system ({exc}); using scipy splu", stacklevel=3)
+    return _ScipyFactor(A), "scipy"
+
+
+class _Solve(torch.autograd.Function):
+    """V = A^{-1} (R vec(J) + lambda K_a^T T_a); backward is one more solve with the same factor."""
+
+    @staticmethod
+    def forward(ctx, J, T_a, system: "PoissonSystem"):
+        ctx.system = system
+        return system._solve_raw(J, T_a)
+
+    @staticmethod
+    def backward(ctx, grad_V):
+        s: PoissonSystem = ctx.system
+        y = s._apply_inverse(grad_V)  # A symmetric: A^{-T} = A^{-1}
+        grad_J = grad_T = None
+        if ctx.needs_input_grad[0]:
+            # d/dJ of <y, R vec(J)> = R^T y, laid out back as (F, 3, 3)
+            gJ = s._numpy(y)
+            gJ = (s._R.T @ gJ).reshape(-1, 3, 3).swapaxes(1, 2)
+            grad_J = torch.as_tensor(np.ascontiguousarray(gJ), device=grad_V.device, dtype=grad_V.dtype)
+            if s.planar:
+                grad_J = grad_J * s._planar_mask
+        if ctx.needs_input_grad[1]:
+            grad_T = s.anchor_weight * y[s._anchor_t]
+        return grad_J, grad_T, None
+
+
+class PoissonSystem:
+    """Prefactorised anchored Poisson system of a source mesh (Eqn. 4).
+
+    Args:
+        V0: (V, 3) source positions (normalised units).
+        F: (F, 3) faces.
+        anchor_ids: (V_a,) indices of the anchor vertices K_a (at least one per connected component).
+        anchor_weight: lambda of Eqn. 3.
+        planar: keep z = 0 (2D meshes); defaults to "all of V0 has z = 0".
+        backend: "auto" (cholespy, scipy fallback with a warning), "cholespy" or "scipy".
+
+    Attributes:
+        G (3F, V), M (3F, 3F), L (V, V) as scipy sparse; J0: torch float64 (F, 3, 3) source Jacobians.
+    """
+
+    def __init__(
+        self,
+        V0: np.ndarray,
+        F: np.ndarray,
+        anchor_ids,
+        anchor_weight: float = 1.0,
+        planar: bool | None = None,
+        backend: str = "auto",
+        device: str | torch.device = "cpu",
+    ):
+        V0 = np.asarray(V0, dtype=np.float64)
+        F = np.asarray(F, dtype=np.int64)
+        anchor_ids = np.unique(np.asarray(anchor_ids, dtype=np.int64).reshape(-1))
+        if len(anchor_ids) == 0:
+            raise MeshError("at least one anchor vertex is needed: without anchors V is defined up to a translation")
+        if anchor_ids.min() < 0 or anchor_ids.max() >= len(V0):
+            raise MeshError(f"anchor indices must lie in [0, {len(V0)}), got {anchor_ids.min()}..{anchor_ids.max()}")
+        if anchor_weight <= 0:
+            raise ValueError(f"anchor_weight (lambda) must be > 0, got {anchor_weight}")
+        check_anchored_components(F, len(V0), anchor_ids)
+
+        self.V0 = V0
+        self.F = F
+        self.anchor_ids = anchor_ids
+        self.anchor_weight = float(anchor_weight)
+        self.planar = bool(np.all(V0[:, 2] == 0)) if planar is None else bool(planar)
+        self.device = torch.device(device)
+
+        self.G = grad(V0, F)
+        self.M = mass(V0, F)
+        self.L = laplacian(self.G, self.M)
+        nV = len(V0)
+        K_a = sp.csr_matrix((np.ones(len(anchor_ids)), (np.arange(len(anchor_ids)), anchor_ids)), shape=(len(anchor_ids), nV))
+        self.A = (self.L.T @ self.L + self.anchor_weight * (K_a.T @ K_a)).tocsc()
+        self._R = (self.L.T @ self.G.T @ self.M).tocsr()  # (V, 3F): rhs = R vec(J) + lambda K_a^T T_a
+        self._factor, self.backend = _factorize(self.A, backend)
+        self._anchor_t = torch.as_tensor(anchor_ids, device=self.device)
+        self._planar_mask = torch.ones(3, 3, dtype=torch.float64, device=self.device)
+        self._planar_mask[2, :] = 0.0  # row 2 = dz/dx_i: a 2D mesh never leaves z = 0
+        self.J0 = torch.as_tensor(jacobians(self.G, V0), dtype=torch.float64, device=self.device)
+        if self.planar:
+            self.J0 = self.J0 * self._planar_mask
+
+    @property
+    def anchor_positions(self) -> torch.Tensor:
+        """(V_a, 3) source positions of the anchors, T_a of Eqn. 3 for a pure deformation."""
+        return torch.as_tensor(self.V0[self.anchor_ids], dtype=torch.float64, device=self.device)
+
+    # -- raw numerics ------------------------------------------------------------------------
+    @staticmethod
+    def _numpy(x: torch.Tensor) -> np.ndarray:
+        return x.detach().to("cpu", torch.float64).numpy()
+
+    def _apply_inverse(self, b: torch.Tensor) -> torch.Tensor:
+        x = self._factor.solve(self._numpy(b))
+        return torch.as_tensor(x, device=b.device, dtype=torch.float64)
+
+    def _solve_raw(self, J: torch.Tensor, T_a: torch.Tensor) -> torch.Tensor:
+        if self.planar:
+            J = J * self._planar_mask
+        rhs = self._R @ flatten_jacobians(self._numpy(J))
+        rhs[self.anchor_ids] += self.anchor_weight * self._numpy(T_a)
+        V = torch.as_tensor(self._factor.solve(rhs), device=J.device, dtype=torch.float64)
+        return V
+
+    # -- public ------------------------------------------------------------------------------
+    def solve(self, J: torch.Tensor, anchor_targets: torch.Tensor | None = None) -> torch.Tensor:
+        """V* of Eqn. 4, differentiable in ``J`` (F, 3, 3) and ``anchor_targets`` T_a (V_a, 3).
+
+        Returns (V, 3) float64 on J's device. Anchor targets default to the anchors' source positions.
+        """
+        if J.shape != (len(self.F), 3, 3):
+            raise ValueError(f"J must have shape ({len(self.F)}, 3, 3), got {tuple(J.shape)}")
+        if anchor_targets is None:
+            anchor_targets = self.anchor_positions
+        if anchor_targets.shape != (len(self.anchor_ids), 3):
+            raise ValueError(f"anchor_targets must have shape ({len(self.anchor_ids)}, 3), got {tuple(anchor_targets.shape)}")
+        J = J.to(torch.float64)
+        anchor_targets = anchor_targets.to(device=J.device, dtype=torch.float64)
+        return _Solve.apply(J, anchor_targets, self)
+
+
+def check_anchored_components(F: np.ndarray, n_vertices: int, anchor_ids: np.ndarray) -> None:
+    """Raise a :class:`MeshError` naming every connected component that has no anchor.
+
+    Without an anchor a component's position is undetermined and Eqn. 4's matrix is singular.
+    """
+    labels = face_components(F, n_vertices)
+    used = np.zeros(n_vertices, dtype=bool)
+    used[F.ravel()] = True
+    comps = np.unique(labels[used])
+    anchored = set(np.unique(labels[anchor_ids]).tolist())
+    missing = [c for c in comps if c not in anchored]
+    if missing:
+        sizes = {int(c): int(np.sum(labels[used] == c)) for c in missing}
+        desc = ", ".join(f"component {c} ({n} vertices, e.g. vertex {int(np.flatnonzero(labels == c)[0])})" for c, n in sizes.items())
+        raise MeshError(
+            f"the mesh has {len(comps)} connected components and {len(missing)} of them contain no anchor: {desc}. "
+            "Each component needs at least one anchor vertex, otherwise its position is undetermined "
+            "(the Poisson matrix is singular). Add an anchor on each, or drop floating parts with "
+            "drop_floating=True / --drop-floating."
+        )
