@@ -1,0 +1,19 @@
+"""Subcommands of `apap-mi`. One module per command; `add_all` registers them in a fixed order."""
+
+from __future__ import annotations
+
+import importlib
+
+# (module under apap_mi.commands) -- each defines add_parser(subparsers), which sets `func`.
+_COMMANDS = ("deform", "arap", "render", "synth", "train_prior", "mesh2d", "demo")
+
+
+def add_all(subparsers) -> None:
+    for name in _COMMANDS:
+        try:
+            module = importlib.import_module(f"apap_mi.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"apap_mi.commands.{name}":
+                continue  # command not built yet
+            raise
+        module.add_parser(subparsers)

@@ -1,0 +1,108 @@
+"""The interface every image prior of Alg. 1 implements, and the SDS arithmetic they share.
+
+Images cross this interface as torch tensors of shape (B, 3, H, W), values in [0, 1], on the
+prior's device. A prior resizes them to the resolution it works at.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+
+@dataclass
+class SDSConfig:
+    """Score distillation settings (DreamFusion / official APAP defaults)."""
+
+    t_min: float = 0.02
+    """Lower end of t ~ U[t_min, t_max], as a fraction of the training timesteps."""
+    t_max: float = 0.98
+    """Upper end of the timestep range."""
+    guidance_scale: float = 100.0
+    """s in the official CFG form eps_text + s (eps_text - eps_uncond)."""
+    grad_clip: float = 2.0
+    """|w(t)(eps_hat - eps)| is clamped to this value; NaNs are zeroed."""
+
+
+def sample_timestep(num_train_timesteps: int, cfg: SDSConfig, generator: torch.Generator | None) -> int:
+    """t ~ U[t_min, t_max] of the training timesteps, as an integer index."""
+    lo = int(round(cfg.t_min * num_train_timesteps))
+    hi = int(round(cfg.t_max * num_train_timesteps))
+    return int(torch.randint(lo, hi + 1, (1,), generator=generator).item())
+
+
+def guided_noise(eps_cond: torch.Tensor, eps_uncond: torch.Tensor, scale: float) -> torch.Tensor:
+    """Official APAP form of classifier-free guidance: eps_c + s (eps_c - eps_u)."""
+    return eps_cond + scale * (eps_cond - eps_uncond)
+
+
+def sds_gradient(eps_hat: torch.Tensor, eps: torch.Tensor, alpha_bar_t: torch.Tensor, clip: float) -> torch.Tensor:
+    """w(t) (eps_hat - eps) with w(t) = 1 - alpha_bar_t, NaNs zeroed, clamped to +-clip."""
+    g = (1.0 - alpha_bar_t) * (eps_hat - eps)
+    g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
+    return g.clamp(-clip, clip)
+
+
+def sds_surrogate(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """Loss whose gradient w.r.t. ``x`` is ``grad / x.numel()``.
+
+    0.5 * mean((x - (x - grad).detach())^2), as the official code. The mean reduction divides the SDS
+    gradient by the number of elements of x (e.g. 4*64*64 latents for SD at 512^2), which is part of
+    what sets its balance against L_h at w_sds = 1.
+    """
+    target = (x - grad).detach()
+    return 0.5 * torch.nn.functional.mse_loss(x, target, reduction="mean")
+
+
+class Prior(abc.ABC):
+    """An image prior that scores renders of the deforming mesh (Alg. 1, L_SDS)."""
+
+    name: str = "prior"
+    image_size: int = 64
+    """Resolution (square) the prior works at; renders are resized to it."""
+
+    @abc.abstractmethod
+    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Scalar SDS loss for (B, 3, H, W) images in [0, 1]; its gradient is the SDS gradient."""
+
+    def finetune(
+        self,
+        images: torch.Tensor,
+        masks: torch.Tensor,
+        steps: int,
+        generator: torch.Generator | None = None,
+        progress: bool = True,
+    ) -> list[float]:
+        """Instance adaptation (LoRA) on renders of the source mesh; returns the loss per step.
+
+        ``images`` (N, 3, H, W) are renders over black and ``masks`` (N, 1, H, W) their coverage, so
+        a random background colour can be composited at each step.
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no instance adaptation")
+
+    def save_adapter(self, directory: str | Path) -> None:
+        raise NotImplementedError(f"{type(self).__name__} has no adapter to save")
+
+    def load_adapter(self, directory: str | Path) -> None:
+        raise NotImplementedError(f"{type(self).__name__} has no adapter to load")
+
+    @property
+    def supports_finetune(self) -> bool:
+        return type(self).finetune is not Prior.finetune
+
+
+class NoPrior(Prior):
+    """The "none" prior: L_SDS = 0 (Alg. 1 reduces to the L_h optimisation)."""
+
+    name = "none"
+
+    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return images.sum() * 0.0
+
+
+def composite(images: torch.Tensor, masks: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
+    """images + (1 - mask) * background, for (B,3,H,W) renders over black and (B,1,H,W) masks."""
+    return images + (1.0 - masks) * background.view(-1, 3, 1, 1)
