@@ -22,7 +22,8 @@ DEFAULT_DIRS = (
     "/usr/lib",
     "/usr/local/lib",
 )
-_NAME = re.compile(r"libLLVM[-.]?(\d+)(?:\.(\d+))?(?:\.(\d+))?(?:[a-z]*)?\.so(?:\.(\d+))?(?:\.(\d+))?(?:\.(\d+))?$")
+# libLLVM-14.0.6.so.1, libLLVM-15.so, libLLVM.so.19.1 (Debian 12 names), libLLVM.so.18.1 ...
+_NAME = re.compile(r"^libLLVM(?:-(\d+)(?:\.(\d+))?(?:\.(\d+))?)?(?:git)?\.so(?:\.(\d+)(?:\.(\d+))?(?:\.(\d+))?)?$")
 
 INSTALL_HINT = (
     "apap_mi needs libLLVM >= {min} for Dr.Jit's llvm backend (LLVM 15 and older abort with "
@@ -37,10 +38,12 @@ class LLVMNotFoundError(ImportError):
 
 def llvm_version(path: str) -> tuple[int, ...] | None:
     """Version encoded in a libLLVM file name, e.g. ``libLLVM.so.19.1`` -> (19, 1)."""
-    m = _NAME.search(os.path.basename(path))
+    m = _NAME.match(os.path.basename(path))
     if m is None:
         return None
-    parts = [int(g) for g in m.groups() if g is not None]
+    # the version in the name (libLLVM-15.so.1) wins over the soname version (libLLVM.so.19.1)
+    name_part, so_part = m.groups()[:3], m.groups()[3:]
+    parts = [int(g) for g in (name_part if name_part[0] is not None else so_part) if g is not None]
     return tuple(parts) if parts else None
 
 

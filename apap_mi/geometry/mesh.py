@@ -219,24 +219,35 @@ def clean(mesh: Mesh, merge_tol: float = 1e-10) -> Mesh:
     )
 
 
-def drop_small_components(mesh: Mesh, keep_ids: np.ndarray) -> Mesh:
-    """Remove every component that contains none of the vertices ``keep_ids`` (e.g. the anchors)."""
+def drop_small_components(mesh: Mesh, keep_ids: np.ndarray) -> tuple[Mesh, np.ndarray]:
+    """Remove every component that contains none of the vertices ``keep_ids`` (e.g. the anchors).
+
+    Returns the mesh and ``old_to_new`` (V,), the new index of each vertex (-1 where removed).
+    """
     labels = face_components(mesh.F, len(mesh.V))
     keep_labels = np.unique(labels[np.asarray(keep_ids, dtype=np.int64)])
-    keep_face = np.isin(labels[mesh.F[:, 0]], keep_labels)
+    keep_vertex = np.isin(labels, keep_labels)
+    keep_face = keep_vertex[mesh.F[:, 0]]
     n_drop = int(len(np.unique(labels)) - len(keep_labels))
+    old_to_new = -np.ones(len(mesh.V), dtype=np.int64)
+    old_to_new[keep_vertex] = np.arange(int(keep_vertex.sum()))
     if n_drop == 0:
-        return mesh
+        return mesh, old_to_new
     log = list(mesh.log) + [
-        f"dropped {n_drop} floating components without anchors ({int((~keep_face).sum())} faces)"
+        f"dropped {n_drop} floating components without anchors ({int((~keep_face).sum())} faces, "
+        f"{int((~keep_vertex).sum())} vertices)"
     ]
+    src = mesh.source_index
     sub = dataclasses.replace(
         mesh,
-        F=mesh.F[keep_face],
+        V=mesh.V[keep_vertex],
+        F=old_to_new[mesh.F[keep_face]],
         FTC=mesh.FTC[keep_face] if mesh.FTC is not None else None,
+        colors=mesh.colors[keep_vertex] if mesh.colors is not None else None,
+        source_index=np.where(src >= 0, old_to_new[np.clip(src, 0, None)], -1) if src is not None else None,
         log=log,
     )
-    return clean(sub, merge_tol=0)
+    return sub, old_to_new
 
 
 # ----------------------------------------------------------------------------------------------

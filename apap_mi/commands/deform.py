@@ -1,0 +1,68 @@
+"""`apap-mi deform`: Alg. 1 on one mesh and edit."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from apap_mi.commands._common import add_mesh_and_edit, load_inputs
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("deform", help="deform a mesh As-Plausible-As-Possible", description=__doc__)
+    add_mesh_and_edit(p)
+    add_config_arguments(p)
+    p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out from state.pt")
+    p.set_defaults(func=run)
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    from apap_mi.deform import INITS, PRIORS, STAGES
+
+    g = p.add_argument_group("optimisation (defaults: the paper's)")
+    g.add_argument("--prior", choices=PRIORS, default="tiny", help="image prior (default: the embedded 'tiny')")
+    g.add_argument("--model", help="Stable Diffusion model id or local diffusers folder (--prior sd)")
+    g.add_argument("--dim", choices=("auto", "2d", "3d"), default="auto")
+    g.add_argument("--init", choices=INITS, default="lh", help="FirstStage variant (Table 1 ablation)")
+    g.add_argument("--stages", choices=STAGES, default="both", help="'first' = L_h only, 'second' = SecondStage only")
+    g.add_argument("--no-lora", dest="lora", action="store_false", help="skip the instance adaptation")
+    g.add_argument("--iters-first", type=int, help="M (default 300)")
+    g.add_argument("--iters-second", type=int, help="N (default 700 for 2D, 1000 for 3D)")
+    g.add_argument("--lora-steps", type=int, help="LoRA steps (default 60 for 2D, 200 for 3D)")
+    g.add_argument("--lr", type=float)
+    g.add_argument("--w-sds", type=float)
+    g.add_argument("--w-h", type=float)
+    g.add_argument("--resolution", type=int, help="render resolution (default: the prior's preset)")
+    g.add_argument("--spp", type=int)
+    g.add_argument("--seed", type=int)
+    g.add_argument("--device", help="torch device, e.g. cuda (also selects cuda_ad_rgb)")
+    g.add_argument("--checkpoint-every", type=int)
+    g.add_argument("--frame-every", type=int)
+    g.add_argument("--drop-floating", action="store_true", help="drop components without anchors instead of failing")
+
+
+def config_from_args(args: argparse.Namespace):
+    from apap_mi.deform import DeformConfig
+
+    names = {f.name for f in dataclasses.fields(DeformConfig)}
+    given = {k: v for k, v in vars(args).items() if k in names and v is not None}
+    if not given.get("drop_floating"):
+        given.pop("drop_floating", None)
+    return DeformConfig(**given)
+
+
+def run(args: argparse.Namespace) -> int:
+    from apap_mi.deform import deform
+
+    mesh, edit = load_inputs(args)
+    config = config_from_args(args)
+    try:
+        result = deform(mesh, edit, config, out_dir=args.out, resume=args.resume)
+    except KeyboardInterrupt:
+        print(f"\n[apap-mi] interrupted; continue with: apap-mi deform ... --out {args.out} --resume")
+        return 130
+    print(
+        f"[apap-mi] handle error {result.handle_error_before:.4f} -> {result.handle_error_after:.4f} "
+        f"(normalised units); wrote {args.out}/deformed.obj, report.json, summary.png"
+    )
+    return 0

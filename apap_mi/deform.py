@@ -1,0 +1,523 @@
+"""As-Plausible-As-Possible deformation: Alg. 1 of the paper.
+
+    J <- J_0
+    FirstStage:  M iterations   J <- Adam(J, grad_J  w_h L_h(V*(J)))
+    SecondStage: N iterations   J <- Adam(J, grad_J (w_h L_h(V*(J)) + w_sds L_SDS(R(V*(J), C_i))))
+
+with V*(J) the anchored Poisson solve of Eqn. 4 (:class:`apap_mi.geometry.PoissonSystem`), R the
+Mitsuba renderer (:class:`apap_mi.render.Renderer`) and L_SDS from an image prior
+(:mod:`apap_mi.prior`), instance-adapted with LoRA on renders of the source beforehand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from apap_mi.edit import Edit
+from apap_mi.geometry.mesh import Mesh, drop_small_components
+from apap_mi.geometry.operators import jacobians
+from apap_mi.geometry.poisson import PoissonSystem
+
+PRIORS = ("tiny", "sd", "none")
+INITS = ("lh", "arap", "poisson")
+STAGES = ("both", "first", "second")
+
+
+class DeformError(RuntimeError):
+    """The optimisation cannot go on (non-finite values, bad configuration); the message says why."""
+
+
+@dataclass
+class DeformConfig:
+    """Settings of Alg. 1. Defaults are the paper's (supplementary Sec. B) unless stated."""
+
+    prior: str = "tiny"
+    """Image prior for L_SDS: 'tiny' (embedded DDPM shipped with the package), 'sd' (Stable Diffusion
+    2.1-base + LoRA, the paper's) or 'none' (L_h only: the SecondStage is skipped)."""
+    dim: str = "auto"
+    """'2d' (one front view), '3d' (four canonical views) or 'auto' (planar mesh -> 2d)."""
+    iters_first: int = 300
+    """M: FirstStage iterations of L_h."""
+    iters_second: int | None = None
+    """N: SecondStage iterations of L_h + L_SDS; None -> 700 for 2D, 1000 for 3D."""
+    lr: float = 1e-3
+    """Adam learning rate on J in both stages."""
+    w_h: float = 1.0
+    """Weight of the handle loss L_h."""
+    w_sds: float = 1.0
+    """Weight of L_SDS."""
+    anchor_weight: float = 1.0
+    """lambda of Eqn. 3 (the official code's constraint weight)."""
+    region_radius: float | None = None
+    """r of region handles/anchors in normalised units; None -> the edit's (0.01 by default)."""
+    region_handles: bool | None = None
+    """Grow handles into regions of radius r; None -> True for 2D, False for 3D (as the paper)."""
+    region_anchors: bool = True
+    """Grow anchors into regions of radius r (the paper does, in 2D and 3D)."""
+    init: str = "lh"
+    """FirstStage variant (Table 1): 'lh' (optimise L_h), 'arap' (ARAP result) or 'poisson'
+    (Poisson solve with the handles as hard constraints)."""
+    stages: str = "both"
+    """'both' (Alg. 1), 'first' (L_h only) or 'second' (SecondStage from J_0)."""
+    lora: bool = True
+    """Instance adaptation of the prior with LoRA on renders of the source (Sec. 3.2)."""
+    lora_steps: int | None = None
+    """LoRA steps; None -> 60 for 2D, 200 for 3D (the paper's)."""
+    resolution: int | None = None
+    """Render resolution; None -> the prior's preset: 512 for 'sd' (the paper's), twice the embedded
+    prior's working size for 'tiny' (64 px model -> 128 px renders, averaged down), 256 for 'none'
+    (pictures only)."""
+    spp: int = 4
+    """Samples per pixel of the differentiable renders (anti-aliasing)."""
+    seed: int = 0
+    """Seed of every random choice (views, backgrounds, timesteps, noise, render samples)."""
+    model: str | None = None
+    """Stable Diffusion model id or local diffusers directory (prior 'sd')."""
+    object_name: str | None = None
+    """Object name for the prompt / class of the prior; None -> the mesh's metadata."""
+    device: str = "cpu"
+    """Torch device of J, the solve's outputs and the prior; 'cuda' also selects cuda_ad_rgb."""
+    variant: str | None = None
+    """Mitsuba variant; None -> llvm_ad_rgb on CPU, cuda_ad_rgb on CUDA."""
+    checkpoint_every: int = 50
+    """Write state.pt every this many iterations (and at the end of each stage)."""
+    frame_every: int = 10
+    """Keep a frame for optim.gif every this many iterations (0: no animation)."""
+    drop_floating: bool = False
+    """Drop connected components that hold no anchor instead of stopping with an error."""
+
+    def resolved(self, mesh: Mesh, edit: Edit) -> "DeformConfig":
+        """A copy with every None replaced by its documented default for this mesh and edit."""
+        if self.prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
+        if self.stages not in STAGES:
+            raise ValueError(f"stages must be one of {STAGES}, got {self.stages!r}")
+        if self.dim not in ("auto", "2d", "3d"):
+            raise ValueError(f"dim must be 'auto', '2d' or '3d', got {self.dim!r}")
+        for name in ("iters_first", "checkpoint_every", "frame_every", "spp"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr must be a positive number, got {self.lr}")
+        dim = ("2d" if mesh.is_planar else "3d") if self.dim == "auto" else self.dim
+        two_d = dim == "2d"
+        if self.resolution is not None:
+            resolution = self.resolution
+        elif self.prior == "sd":
+            resolution = 512
+        elif self.prior == "tiny":
+            resolution = 128
+        else:
+            resolution = 256
+        return dataclasses.replace(
+            self,
+            dim=dim,
+            iters_second=self.iters_second if self.iters_second is not None else (700 if two_d else 1000),
+            region_radius=self.region_radius if self.region_radius is not None else edit.region_radius,
+            region_handles=self.region_handles if self.region_handles is not None else two_d,
+            lora_steps=self.lora_steps if self.lora_steps is not None else (60 if two_d else 200),
+            resolution=resolution,
+            variant=self.variant or ("cuda_ad_rgb" if str(self.device).startswith("cuda") else "llvm_ad_rgb"),
+            object_name=self.object_name or mesh.object_name or mesh.name,
+        )
+
+    @property
+    def runs_second_stage(self) -> bool:
+        return self.stages in ("both", "second") and self.prior != "none"
+
+    @property
+    def runs_first_stage(self) -> bool:
+        return self.stages in ("both", "first") or self.prior == "none"
+
+
+@dataclass
+class Result:
+    """Outcome of :func:`deform`."""
+
+    mesh: Mesh
+    """The deformed mesh (normalised units; ``save_obj`` writes it in the input's units)."""
+    J: torch.Tensor
+    """Final Jacobian field (F, 3, 3)."""
+    edit: Edit
+    """The edit as used (with region handles/anchors)."""
+    config: DeformConfig
+    """The resolved configuration."""
+    history: dict[str, list[float]]
+    """Per-iteration 'stage', 'L_h', 'L_sds'."""
+    seconds: dict[str, dict[str, float]]
+    """Per stage: 'total' and a breakdown ('solve', 'render', 'prior', 'backward', 'step')."""
+    handle_error_before: float
+    handle_error_after: float
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses and solves
+
+
+def handle_loss(V: torch.Tensor, handle_ids: torch.Tensor, T_h: torch.Tensor) -> torch.Tensor:
+    """L_h = mean over handle vertices of ||K_h V - T_h||^2 (Eqn. 5, official normalisation)."""
+    return ((V[handle_ids] - T_h) ** 2).sum(dim=-1).mean()
+
+
+def handle_error(V: np.ndarray, handle_ids: np.ndarray, T_h: np.ndarray) -> float:
+    """Mean Euclidean distance of the handles to their targets (normalised units)."""
+    return float(np.linalg.norm(np.asarray(V)[handle_ids] - T_h, axis=1).mean())
+
+
+def poisson_init(mesh: Mesh, edit: Edit, anchor_weight: float) -> np.ndarray:
+    """J of the Poisson solve with J_0 and the handles as hard constraints (Table 1, 'Poisson init.').
+
+    The handles join the anchors of Eqn. 4 with their targets; the solution's Jacobians are returned
+    as (F, 3, 3).
+    """
+    ids = np.concatenate([edit.anchor_ids, edit.handle_ids])
+    T = np.concatenate([edit.anchor_targets, edit.handle_targets])
+    system = PoissonSystem(mesh.V, mesh.F, ids, anchor_weight=anchor_weight, planar=mesh.is_planar)
+    order = np.argsort(ids)  # PoissonSystem keeps its anchors sorted
+    V = system.solve(system.J0, torch.as_tensor(T[order])).numpy()
+    return jacobians(system.G, V)
+
+
+def arap_init(mesh: Mesh, edit: Edit, G) -> np.ndarray:
+    """J of the ARAP deformation (Table 1, 'ARAP init.')."""
+    from apap_mi.baselines import arap
+
+    return jacobians(G, arap(mesh, edit).V)
+
+
+def _iteration_generator(seed: int, stage: int, iteration: int) -> torch.Generator:
+    """A generator that depends only on (seed, stage, iteration), so a resumed run draws the same."""
+    return torch.Generator().manual_seed((seed * 1_000_003 + stage * 100_003 + iteration) % (2**63))
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+@dataclass
+class _State:
+    J: torch.Tensor
+    stage: int  # 1 or 2: the stage the next iteration belongs to
+    iteration: int  # next iteration to run within that stage
+    optimizer: dict | None
+    history: dict[str, list[float]] = field(default_factory=lambda: {"stage": [], "L_h": [], "L_sds": []})
+    seconds: dict[str, dict[str, float]] = field(default_factory=dict)
+
+
+def save_state(path: Path, state: _State, config: DeformConfig) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(
+        {
+            "J": state.J.detach().cpu(),
+            "stage": state.stage,
+            "iteration": state.iteration,
+            "optimizer": state.optimizer,
+            "history": state.history,
+            "seconds": state.seconds,
+            "config": dataclasses.asdict(config),
+        },
+        tmp,
+    )
+    tmp.replace(path)
+
+
+def load_state(path: Path, config: DeformConfig, device) -> _State:
+    data = torch.load(path, map_location="cpu", weights_only=False)
+    saved = data["config"]
+    ignore = {"checkpoint_every", "frame_every", "device", "variant"}
+    diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(config).items() if k not in ignore and saved.get(k) != v}
+    if diff:
+        raise DeformError(
+            f"{path} was written with different settings and cannot be resumed with these: "
+            + ", ".join(f"{k} (saved {a!r}, now {b!r})" for k, (a, b) in diff.items())
+        )
+    return _State(
+        J=data["J"].to(device),
+        stage=data["stage"],
+        iteration=data["iteration"],
+        optimizer=data["optimizer"],
+        history=data["history"],
+        seconds=data["seconds"],
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# The optimisation
+
+
+class _Timer:
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    def __call__(self, key: str):
+        timer = self
+
+        class _Ctx:
+            def __enter__(self):
+                self.t = time.perf_counter()
+
+            def __exit__(self, *exc):
+                timer.seconds[key] += time.perf_counter() - self.t
+
+        return _Ctx()
+
+
+def _check_finite(it: int, stage: int, values: dict[str, torch.Tensor], J: torch.Tensor, checkpoint: Path | None):
+    bad = [k for k, v in values.items() if not torch.isfinite(v).all()]
+    if J.grad is not None and not torch.isfinite(J.grad).all():
+        bad.append("grad J")
+    if bad:
+        where = f"the last good checkpoint is {checkpoint}" if checkpoint is not None and checkpoint.exists() else "no checkpoint was written yet"
+        raise DeformError(
+            f"stage {stage}, iteration {it}: {', '.join(bad)} became NaN/Inf "
+            f"({', '.join(f'{k}={float(v.detach().float().mean()):.4g}' for k, v in values.items())}); "
+            f"stopped, {where}. Try a lower lr or w_sds, or check the edit's targets."
+        )
+
+
+def _run_stage(
+    stage: int,
+    iterations: int,
+    state: _State,
+    system: PoissonSystem,
+    edit_t: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    config: DeformConfig,
+    sds_term,
+    frame_hook,
+    checkpoint: Path | None,
+    progress: bool,
+) -> None:
+    """Run (the rest of) one stage of Alg. 1, updating ``state`` in place."""
+    from tqdm.auto import tqdm
+
+    h_ids, T_h, T_a = edit_t
+    J = state.J.detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([J], lr=config.lr)
+    if state.optimizer is not None and state.stage == stage and state.iteration > 0:
+        opt.load_state_dict(state.optimizer)
+    start = state.iteration if state.stage == stage else 0
+    timer = _Timer()
+    for k, v in state.seconds.get(f"stage{stage}", {}).items():
+        if k != "total":
+            timer.seconds[k] = v
+    t0 = time.perf_counter() - state.seconds.get(f"stage{stage}", {}).get("total", 0.0)
+    bar = tqdm(range(start, iterations), desc=f"stage {stage}", disable=not progress, initial=start, total=iterations, leave=True)
+    stepped = False
+    it = start
+
+    def snapshot(next_it: int) -> None:
+        state.J = J.detach().clone()
+        state.stage, state.iteration = stage, next_it
+        state.optimizer = opt.state_dict()
+        state.seconds[f"stage{stage}"] = {**timer.seconds, "total": time.perf_counter() - t0}
+
+    try:
+        for it in bar:
+            stepped = False
+            gen = _iteration_generator(config.seed, stage, it)
+            with timer("solve"):
+                V = system.solve(J, T_a)
+                L_h = handle_loss(V, h_ids, T_h)
+            L_sds = sds_term(V, it, gen, timer) if sds_term is not None else torch.zeros((), dtype=V.dtype)
+            loss = config.w_h * L_h + config.w_sds * L_sds
+            opt.zero_grad(set_to_none=True)
+            with timer("backward"):
+                loss.backward()
+            _check_finite(it, stage, {"L_h": L_h, "L_sds": L_sds}, J, checkpoint)
+            with timer("step"):
+                opt.step()
+            stepped = True
+            state.history["stage"].append(stage)
+            state.history["L_h"].append(float(L_h))
+            state.history["L_sds"].append(float(L_sds))
+            bar.set_postfix(L_h=f"{float(L_h):.2e}", SDS=f"{float(L_sds):.2e}")
+            if frame_hook is not None and config.frame_every and (it + 1) % config.frame_every == 0:
+                frame_hook(stage, it + 1, V.detach())
+            if checkpoint is not None and config.checkpoint_every and (it + 1) % config.checkpoint_every == 0:
+                snapshot(it + 1)
+                save_state(checkpoint, state, config)
+    except KeyboardInterrupt:
+        # Leave a resumable state at the last iteration boundary (history is appended after the step).
+        snapshot(it + 1 if stepped else it)
+        if checkpoint is not None:
+            save_state(checkpoint, state, config)
+        bar.close()
+        raise
+    bar.close()
+    snapshot(iterations)
+    if checkpoint is not None:
+        save_state(checkpoint, state, config)
+
+
+def remap_edit(edit: Edit, old_to_new: np.ndarray) -> Edit:
+    """The edit on a mesh whose vertices were renumbered (``old_to_new[i] = -1``: removed)."""
+    h, a = old_to_new[edit.handle_ids], old_to_new[edit.anchor_ids]
+    if np.any(h < 0) or np.any(a < 0):
+        raise DeformError("a handle or anchor lies on a component that was dropped")
+    return dataclasses.replace(edit, handle_ids=h, anchor_ids=a)
+
+
+def prepare_edit(mesh: Mesh, edit: Edit, config: DeformConfig) -> Edit:
+    """The edit as the optimiser uses it: validated, with region handles/anchors per the config."""
+    edit.validate(len(mesh.V))
+    edit = dataclasses.replace(edit, region_radius=config.region_radius)
+    return edit.with_regions(mesh.V, handles=bool(config.region_handles), anchors=config.region_anchors)
+
+
+def deform(
+    mesh: Mesh,
+    edit: Edit,
+    config: DeformConfig | None = None,
+    out_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    prior=None,
+) -> Result:
+    """Deform ``mesh`` by ``edit`` with Alg. 1; writes the outputs into ``out_dir`` when given.
+
+    ``prior`` overrides the prior named in the config (an :class:`apap_mi.prior.Prior` instance).
+    With ``resume``, ``out_dir/state.pt`` is continued to the same result as an uninterrupted run.
+    """
+    from apap_mi import outputs
+
+    config = (config or DeformConfig()).resolved(mesh, edit)
+    if config.drop_floating:
+        mesh, old_to_new = drop_small_components(mesh, edit.anchor_ids)
+        edit = remap_edit(edit, old_to_new)
+    edit_used = prepare_edit(mesh, edit, config)
+    device = torch.device(config.device)
+    out = Path(out_dir) if out_dir is not None else None
+    checkpoint = out / "state.pt" if out is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        outputs.remove_previous_outputs(out, keep_state=resume)
+        if resume and not checkpoint.exists():
+            raise DeformError(f"--resume: {checkpoint} not found; start the run without --resume")
+
+    system = PoissonSystem(mesh.V, mesh.F, edit_used.anchor_ids, anchor_weight=config.anchor_weight,
+                           planar=config.dim == "2d" and mesh.is_planar, device=device)
+    # PoissonSystem sorts its anchors: align the targets with that order.
+    order = np.argsort(edit_used.anchor_ids, kind="stable")
+    T_a = torch.as_tensor(edit_used.anchor_targets[order], dtype=torch.float64, device=device)
+    h_ids = torch.as_tensor(edit_used.handle_ids, device=device)
+    T_h = torch.as_tensor(edit_used.handle_targets, dtype=torch.float64, device=device)
+
+    renderer = None
+    if out is not None or config.runs_second_stage:
+        from apap_mi.render import Renderer
+
+        renderer = Renderer(mesh, views=config.dim, resolution=config.resolution, spp=config.spp,
+                            look="unlit", variant=config.variant)
+
+    # -- prior and its instance adaptation ---------------------------------------------------
+    if config.runs_second_stage and prior is None:
+        from apap_mi.prior.factory import load_prior
+
+        prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
+    lora_info = None
+    if config.runs_second_stage and config.lora:
+        lora_info = _instance_adaptation(prior, renderer, mesh, config, out, progress)
+
+    # -- initial state -----------------------------------------------------------------------
+    if resume:
+        state = load_state(checkpoint, config, device)
+    else:
+        if config.init == "lh" or config.stages == "second":
+            J_init = system.J0
+        elif config.init == "poisson":
+            J_init = torch.as_tensor(poisson_init(mesh, edit_used, config.anchor_weight), dtype=torch.float64, device=device)
+        else:
+            J_init = torch.as_tensor(arap_init(mesh, edit_used, system.G), dtype=torch.float64, device=device)
+        first_stage = config.runs_first_stage and config.init == "lh"
+        state = _State(J=J_init, stage=1 if first_stage else 2, iteration=0, optimizer=None)
+
+    frames = outputs.FrameRecorder(out / "frames", renderer) if out is not None and config.frame_every else None
+    frame_hook = frames.add if frames is not None else None
+    edit_t = (h_ids, T_h, T_a)
+
+    if state.stage == 1:
+        _run_stage(1, config.iters_first, state, system, edit_t, config, None, frame_hook, checkpoint, progress)
+        state.stage, state.iteration, state.optimizer = 2, 0, None
+    if config.runs_second_stage and state.stage == 2:
+        sds_term = _make_sds_term(renderer, prior, config, device)
+        _run_stage(2, config.iters_second, state, system, edit_t, config, sds_term, frame_hook, checkpoint, progress)
+
+    with torch.no_grad():
+        V = system.solve(state.J, T_a)
+    if not torch.isfinite(V).all():
+        raise DeformError("the final solve produced NaN/Inf vertices")
+    V_np = V.cpu().numpy()
+    result = Result(
+        mesh=mesh.with_vertices(V_np),
+        J=state.J,
+        edit=edit_used,
+        config=config,
+        history=state.history,
+        seconds=state.seconds,
+        handle_error_before=handle_error(mesh.V, edit.handle_ids, edit.handle_targets),
+        handle_error_after=handle_error(V_np, edit.handle_ids, edit.handle_targets),
+    )
+    if out is not None:
+        outputs.write_all(out, mesh, edit, result, renderer, frames, prior_name=getattr(prior, "name", config.prior),
+                          lora_info=lora_info)
+    return result
+
+
+def _make_sds_term(renderer, prior, config: DeformConfig, device):
+    """L_SDS(R(V, C_i)) for a view sampled uniformly per iteration, over a random background."""
+
+    def sds_term(V: torch.Tensor, it: int, gen: torch.Generator, timer) -> torch.Tensor:
+        view = int(torch.randint(renderer.num_views, (1,), generator=gen))
+        background = torch.rand(3, generator=gen, dtype=torch.float32)
+        render_seed = int(torch.randint(2**31 - 1, (1,), generator=gen))
+        with timer("render"):
+            rgb, _ = renderer(V.float(), view=view, seed=render_seed, background=background.to(V.device), need_mask=False)
+        with timer("prior"):
+            image = rgb.permute(2, 0, 1)[None].to(device)
+            L_sds = prior.sds_loss(image, generator=gen)
+        return L_sds
+
+    return sds_term
+
+
+def _instance_adaptation(prior, renderer, mesh: Mesh, config: DeformConfig, out: Path | None, progress: bool):
+    """LoRA on renders of the source from the rig's views; cached in ``out/lora``."""
+    if not prior.supports_finetune:
+        return {"status": f"prior '{prior.name}' has no instance adaptation"}
+    cache = out / "lora" if out is not None else None
+    key = {"prior": prior.name, "steps": config.lora_steps, "seed": config.seed, "dim": config.dim,
+           "resolution": config.resolution, "model": config.model, "object_name": config.object_name}
+    if cache is not None and (cache / "apap_mi_cache.json").is_file():
+        if json.loads((cache / "apap_mi_cache.json").read_text()) == key:
+            prior.load_adapter(cache)
+            return {"status": "loaded from cache", "dir": str(cache), **key}
+    V0 = torch.as_tensor(mesh.V, dtype=torch.float32)
+    images, masks = [], []
+    with torch.no_grad():
+        for view in range(renderer.num_views):
+            rgb, mask = renderer(V0, view=view, seed=config.seed, background=None, need_mask=True)
+            images.append(rgb.permute(2, 0, 1))
+            masks.append(mask[None])
+    images = torch.stack(images).to(config.device)
+    masks = torch.stack(masks).to(config.device)
+    t0 = time.perf_counter()
+    losses = prior.finetune(images, masks, steps=config.lora_steps,
+                            generator=torch.Generator().manual_seed(config.seed), progress=progress)
+    info = {"status": "trained", "seconds": time.perf_counter() - t0, "loss_first": losses[0] if losses else None,
+            "loss_last": losses[-1] if losses else None, **key}
+    if cache is not None:
+        prior.save_adapter(cache)
+        (cache / "apap_mi_cache.json").write_text(json.dumps(key, indent=2))
+        info["dir"] = str(cache)
+    return info

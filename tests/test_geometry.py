@@ -1,0 +1,133 @@
+"""Operators and the anchored Poisson solve (paper Eqns. 1-4)."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from apap_mi.geometry import PoissonSystem, grad, jacobians, laplacian, mass
+from apap_mi.geometry.mesh import double_areas
+from conftest import grid_mesh, sphere_mesh
+
+
+@pytest.mark.parametrize("make", [lambda: sphere_mesh(2), lambda: grid_mesh(6, jitter=0.3)])
+def test_laplacian_identities(make):
+    m = make()
+    G, M = grad(m.V, m.F), mass(m.V, m.F)
+    L = laplacian(G, M)
+    assert abs(L - (G.T @ M @ G)).max() < 1e-12
+    assert abs(L - L.T).max() < 1e-12
+    assert np.abs(np.asarray(L.sum(axis=1))).max() < 1e-10
+    # positive semi-definite: x^T L x >= 0 for random x
+    x = np.random.default_rng(0).normal(size=(len(m.V), 4))
+    assert np.all(np.einsum("vk,vk->k", x, L @ x) > -1e-10)
+
+
+def test_mass_is_repeated_double_area():
+    m = sphere_mesh(1)
+    d = mass(m.V, m.F).diagonal()
+    np.testing.assert_allclose(d, np.repeat(double_areas(m.V, m.F), 3))
+
+
+def test_laplacian_matches_cotangent_formula():
+    """G^T M G equals twice the cotangent Laplacian (with the double-area mass convention)."""
+    m = sphere_mesh(1)
+    L = laplacian(grad(m.V, m.F), mass(m.V, m.F)).toarray()
+    ref = np.zeros_like(L)
+    for f in m.F:
+        for k in range(3):
+            i, j, o = f[k], f[(k + 1) % 3], f[(k + 2) % 3]
+            a, b = m.V[i] - m.V[o], m.V[j] - m.V[o]
+            cot = a @ b / np.linalg.norm(np.cross(a, b))
+            ref[i, j] -= cot
+            ref[j, i] -= cot
+            ref[i, i] += cot
+            ref[j, j] += cot
+    np.testing.assert_allclose(L, ref, atol=1e-10)
+
+
+def test_gradient_exact_on_linear_functions():
+    m = sphere_mesh(2)
+    G = grad(m.V, m.F)
+    a = np.array([0.3, -1.2, 0.7])
+    g = (G @ (m.V @ a + 0.5)).reshape(-1, 3)
+    # the gradient is the projection of a onto each face's plane
+    e1, e2 = m.V[m.F[:, 1]] - m.V[m.F[:, 0]], m.V[m.F[:, 2]] - m.V[m.F[:, 0]]
+    n = np.cross(e1, e2)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    expected = a[None] - (n @ a)[:, None] * n
+    np.testing.assert_allclose(g, expected, atol=1e-10)
+
+
+def test_jacobians_of_identity_and_affine_maps():
+    m = grid_mesh(4)
+    J0 = jacobians(grad(m.V, m.F), m.V)
+    P = np.diag([1.0, 1.0, 0.0])  # in-plane identity for a planar mesh
+    np.testing.assert_allclose(J0, np.broadcast_to(P, J0.shape), atol=1e-12)
+    A = np.array([[2.0, 0.5, 0.0], [-0.3, 1.5, 0.0], [0.1, 0.2, 0.0]])
+    J = jacobians(grad(m.V, m.F), m.V @ A.T)
+    np.testing.assert_allclose(J, np.broadcast_to(A @ P, J.shape), atol=1e-12)
+
+
+@pytest.mark.parametrize("make", [lambda: sphere_mesh(2), lambda: grid_mesh(8, jitter=0.3)], ids=["3d", "2d"])
+def test_round_trip_returns_source(make):
+    m = make()
+    system = PoissonSystem(m.V, m.F, [0, 5])
+    V = system.solve(system.J0).numpy()
+    assert np.abs(V - m.V).max() < 1e-9
+
+
+def test_planar_solve_stays_in_plane():
+    m = grid_mesh(6, jitter=0.3)
+    system = PoissonSystem(m.V, m.F, [0])
+    assert system.planar
+    J = system.J0 + 0.1 * torch.randn_like(system.J0, generator=torch.Generator().manual_seed(0))
+    V = system.solve(J)
+    assert torch.all(V[:, 2] == 0)
+
+
+def test_matches_dense_least_squares():
+    """Eqn. 3 solved densely: argmin ||L V - G^T M J||^2 + lambda ||K_a V - T_a||^2."""
+    m = sphere_mesh(1)
+    anchors = np.array([0, 3])
+    lam = 0.7
+    system = PoissonSystem(m.V, m.F, anchors, anchor_weight=lam)
+    rng = np.random.default_rng(1)
+    J = system.J0.numpy() + 0.2 * rng.normal(size=system.J0.shape)
+    T_a = m.V[anchors] + 0.1 * rng.normal(size=(2, 3))
+    V = system.solve(torch.as_tensor(J), torch.as_tensor(T_a)).numpy()
+
+    G, M = system.G.toarray(), system.M.toarray()
+    L = G.T @ M @ G
+    K = np.zeros((2, len(m.V)))
+    K[[0, 1], anchors] = 1
+    A = np.vstack([L, np.sqrt(lam) * K])
+    b = np.vstack([G.T @ M @ J.swapaxes(1, 2).reshape(-1, 3), np.sqrt(lam) * T_a])
+    V_ref = np.linalg.lstsq(A, b, rcond=None)[0]
+    assert np.abs(V - V_ref).max() < 1e-8
+
+
+def test_gradcheck_in_J_and_anchor_targets():
+    m = sphere_mesh(0)
+    system = PoissonSystem(m.V, m.F, [0, 4], anchor_weight=1.3)
+    J = (system.J0 + 0.05 * torch.randn(system.J0.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))).requires_grad_(True)
+    T = (system.anchor_positions + 0.01).requires_grad_(True)
+    W = torch.randn(len(m.V), 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    assert torch.autograd.gradcheck(lambda J, T: (system.solve(J, T) * W).sum(), (J, T))
+    assert torch.autograd.gradcheck(lambda J, T: system.solve(J, T), (J, T))
+
+
+def test_gradcheck_planar():
+    m = grid_mesh(3, jitter=0.2)
+    system = PoissonSystem(m.V, m.F, [0])
+    J = system.J0.clone().requires_grad_(True)
+    T = system.anchor_positions.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda J, T: system.solve(J, T), (J, T))
+
+
+def test_scipy_fallback_agrees():
+    m = sphere_mesh(1)
+    a = PoissonSystem(m.V, m.F, [0], backend="cholespy")
+    b = PoissonSystem(m.V, m.F, [0], backend="scipy")
+    J = a.J0 * 1.1
+    assert torch.allclose(a.solve(J), b.solve(J), atol=1e-10)
