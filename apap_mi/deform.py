@@ -339,9 +339,10 @@ def _run_stage(
                 opt.step()
             stepped = True
             state.history["stage"].append(stage)
-            state.history["L_h"].append(float(L_h))
-            state.history["L_sds"].append(float(L_sds))
-            bar.set_postfix(L_h=f"{float(L_h):.2e}", SDS=f"{float(L_sds):.2e}")
+            l_h, l_sds = float(L_h.detach()), float(L_sds.detach())
+            state.history["L_h"].append(l_h)
+            state.history["L_sds"].append(l_sds)
+            bar.set_postfix(L_h=f"{l_h:.2e}", SDS=f"{l_sds:.2e}")
             if frame_hook is not None and config.frame_every and (it + 1) % config.frame_every == 0:
                 frame_hook(stage, it + 1, V.detach())
             if checkpoint is not None and config.checkpoint_every and (it + 1) % config.checkpoint_every == 0:
