@@ -77,8 +77,7 @@ class _Solve(torch.autograd.Function):
         grad_J = grad_T = None
         if ctx.needs_input_grad[0]:
             # d/dJ of <y, R vec(J)> = R^T y, laid out back as (F, 3, 3)
-            gJ = s._numpy(y)
-            gJ = (s._R.T @ gJ).reshape(-1, 3, 3).swapaxes(1, 2)
+            gJ = s._apply_rhs_transpose(s._numpy(y)).reshape(-1, 3, 3).swapaxes(1, 2)
             grad_J = torch.as_tensor(np.ascontiguousarray(gJ), device=grad_V.device, dtype=grad_V.dtype)
             if s.planar:
                 grad_J = grad_J * s._planar_mask
@@ -136,7 +135,11 @@ class PoissonSystem:
         nV = len(V0)
         K_a = sp.csr_matrix((np.ones(len(anchor_ids)), (np.arange(len(anchor_ids)), anchor_ids)), shape=(len(anchor_ids), nV))
         self.A = (self.L.T @ self.L + self.anchor_weight * (K_a.T @ K_a)).tocsc()
-        self._R = (self.L.T @ self.G.T @ self.M).tocsr()  # (V, 3F): rhs = R vec(J) + lambda K_a^T T_a
+        # rhs = L^T (G^T M) vec(J) + lambda K_a^T T_a, applied as a chain of the sparse factors
+        # (far fewer non-zeros than the product R = L^T G^T M, which couples 2-rings).
+        self._GtM = (self.G.T @ self.M).tocsr()  # (V, 3F)
+        self._MG = self._GtM.T.tocsr()  # (3F, V)
+        self._Lt = self.L.T.tocsr()
         self._factor, self.backend = _factorize(self.A, backend)
         self._anchor_t = torch.as_tensor(anchor_ids, device=self.device)
         self._planar_mask = torch.ones(3, 3, dtype=torch.float64, device=self.device)
@@ -155,6 +158,14 @@ class PoissonSystem:
     def _numpy(x: torch.Tensor) -> np.ndarray:
         return x.detach().to("cpu", torch.float64).numpy()
 
+    def _apply_rhs(self, j: np.ndarray) -> np.ndarray:
+        """R j = L^T G^T M j for j (3F, k): the Jacobian part of Eqn. 4's right-hand side."""
+        return self._Lt @ (self._GtM @ j)
+
+    def _apply_rhs_transpose(self, y: np.ndarray) -> np.ndarray:
+        """R^T y = M G L y for y (V, k)."""
+        return self._MG @ (self.L @ y)
+
     def _apply_inverse(self, b: torch.Tensor) -> torch.Tensor:
         x = self._factor.solve(self._numpy(b))
         return torch.as_tensor(x, device=b.device, dtype=torch.float64)
@@ -162,7 +173,7 @@ class PoissonSystem:
     def _solve_raw(self, J: torch.Tensor, T_a: torch.Tensor) -> torch.Tensor:
         if self.planar:
             J = J * self._planar_mask
-        rhs = self._R @ flatten_jacobians(self._numpy(J))
+        rhs = self._apply_rhs(flatten_jacobians(self._numpy(J)))
         rhs[self.anchor_ids] += self.anchor_weight * self._numpy(T_a)
         V = torch.as_tensor(self._factor.solve(rhs), device=J.device, dtype=torch.float64)
         return V

@@ -1,0 +1,126 @@
+"""Benchmark of the anchored Poisson system (Eqn. 4) and one FirstStage iteration.
+
+For 3D ellipsoids of ~2.5k, ~10k and ~40k vertices and a ~10k-vertex 2D grid: factorisation time,
+one raw solve with 3 right-hand sides, one stage-1 iteration (solve + L_h + backward + Adam step),
+and the same iteration with a straightforward scipy ``splu`` solve measured in the same run (ratio).
+
+    python experiments/bench_poisson.py [--repeats 7] [--out experiments/results/bench_poisson.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.sparse.linalg import splu
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+import apap_mi  # noqa: E402,F401
+from apap_mi.deform import handle_loss  # noqa: E402
+from apap_mi.geometry import PoissonSystem  # noqa: E402
+from apap_mi.geometry.operators import flatten_jacobians  # noqa: E402
+from conftest import grid_mesh, sphere_mesh  # noqa: E402
+
+
+def median_time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+class SplSolve(torch.autograd.Function):
+    """The reference: scipy splu of the same A, rhs assembled with scipy, backward with a second splu solve."""
+
+    @staticmethod
+    def forward(ctx, J, T_a, ref):
+        ctx.ref = ref
+        rhs = ref["R"] @ flatten_jacobians(J.detach().numpy())  # one precomputed product L^T G^T M
+        rhs[ref["anchors"]] += ref["lam"] * T_a.detach().numpy()
+        return torch.from_numpy(ref["lu"].solve(rhs))
+
+    @staticmethod
+    def backward(ctx, g):
+        ref = ctx.ref
+        y = ref["lu"].solve(g.numpy())
+        gJ = (ref["R"].T @ y).reshape(-1, 3, 3).swapaxes(1, 2)
+        return torch.from_numpy(np.ascontiguousarray(gJ)), None, None
+
+
+def bench_mesh(name: str, mesh, repeats: int) -> dict:
+    anchors = [int(np.argmin(mesh.V[:, 1]))]
+    handle = int(np.argmax(mesh.V[:, 1]))
+    t = time.perf_counter()
+    system = PoissonSystem(mesh.V, mesh.F, anchors)
+    t_build = time.perf_counter() - t
+    t_factor = median_time(lambda: PoissonSystem(mesh.V, mesh.F, anchors), max(1, repeats // 3))
+    rhs = np.random.default_rng(0).normal(size=(len(mesh.V), 3))
+    t_raw = median_time(lambda: system._factor.solve(rhs), repeats)
+
+    T_h = torch.as_tensor(mesh.V[[handle]] + [0, 0.1, 0])
+    h_ids = torch.tensor([handle])
+    T_a = system.anchor_positions
+
+    def make_iteration(solve):
+        J = system.J0.clone().requires_grad_(True)
+        opt = torch.optim.Adam([J], lr=1e-3)
+
+        def step():
+            V = solve(J, T_a)
+            loss = handle_loss(V, h_ids, T_h)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        return step
+
+    t_iter = median_time(make_iteration(system.solve), repeats)
+    ref = {"R": (system.L.T @ system.G.T @ system.M).tocsr(), "anchors": system.anchor_ids, "lam": system.anchor_weight}
+    t = time.perf_counter()
+    ref["lu"] = splu(system.A.tocsc())
+    t_factor_ref = time.perf_counter() - t
+    t_iter_ref = median_time(make_iteration(lambda J, T: SplSolve.apply(J, T, ref)), repeats)
+    return {
+        "mesh": name, "vertices": len(mesh.V), "faces": len(mesh.F), "backend": system.backend,
+        "build_s": t_build, "factorise_s": t_factor, "raw_solve_3rhs_s": t_raw, "stage1_iter_s": t_iter,
+        "iter_over_raw_solve": t_iter / t_raw, "scipy_factorise_s": t_factor_ref, "scipy_iter_s": t_iter_ref,
+        "speedup_vs_scipy": t_iter_ref / t_iter,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "bench_poisson.json")
+    args = ap.parse_args()
+    cases = [("ellipsoid-2.5k", sphere_mesh(4)), ("ellipsoid-10k", sphere_mesh(5)),
+             ("ellipsoid-40k", sphere_mesh(6)), ("grid2d-10k", grid_mesh(100, jitter=0.3))]
+    rows = [bench_mesh(name, m, args.repeats) for name, m in cases]
+    header = f"{'mesh':16} {'V':>6} {'factor s':>9} {'solve s':>9} {'iter s':>9} {'iter/solve':>10} {'scipy iter s':>12} {'speedup':>8}"
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        print(f"{r['mesh']:16} {r['vertices']:6d} {r['factorise_s']:9.4f} {r['raw_solve_3rhs_s']:9.4f} {r['stage1_iter_s']:9.4f} "
+              f"{r['iter_over_raw_solve']:10.2f} {r['scipy_iter_s']:12.4f} {r['speedup_vs_scipy']:7.2f}x")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"python": platform.python_version(), "torch": torch.__version__, "machine": platform.machine(),
+            "threads": torch.get_num_threads(), "repeats": args.repeats}
+    args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
