@@ -1,0 +1,398 @@
+"""The embedded prior: a small class-conditional pixel-space DDPM trained on APAP-Synth renders.
+
+The paper's prior (Stable Diffusion 2.1) cannot be downloaded here and costs about a minute per step
+on a CPU. This prior ships with the package (``apap_mi/data/tiny_prior/``), works directly on RGB
+pixels at ``image_size`` (48 by default), and is conditioned on the object category through a class
+embedding; the extra last class is the null class used for classifier-free guidance, as the empty
+prompt is for SD. One SDS step costs a few tens of milliseconds.
+
+SDS follows the paper's formula (Eqn. 3 with CFG, DreamFusion's w(t), the official clamp) through the
+shared helpers of :mod:`apap_mi.prior.base`; only the model and the image space differ from SD:
+``x0 = 2 * image - 1`` replaces the VAE latent.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass, fields
+from importlib import resources
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F_nn
+from diffusers import DDIMScheduler, DDPMScheduler, UNet2DModel
+from safetensors.torch import load_file, save_file
+
+from apap_mi.prior.base import (
+    Prior,
+    SDSConfig,
+    composite,
+    guided_noise,
+    sample_timestep,
+    sds_gradient,
+    sds_surrogate,
+)
+
+WEIGHTS_FILE = "unet.safetensors"
+CONFIG_FILE = "config.json"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class TinyPriorConfig:
+    """Architecture, noise schedule and class list of the embedded DDPM (saved as ``config.json``)."""
+
+    categories: tuple[str, ...] = ("object",)
+    """Category names; class i is categories[i], class len(categories) is the null (unconditional) class."""
+    image_size: int = 48
+    """Square resolution the model works at. 48 trains in under an hour on two CPU cores
+    (0.48 s per batch-32 step against 0.97 s at 64 with the same widths); renders are resized to it."""
+    block_out_channels: tuple[int, ...] = (16, 32, 64, 128)
+    """UNet channel widths per resolution level (each level halves the resolution)."""
+    layers_per_block: int = 1
+    """ResNet blocks per level."""
+    attention_levels: int = 1
+    """How many of the lowest-resolution levels carry self-attention (the LoRA targets of Sec. 3.2)."""
+    attention_head_dim: int = 16
+    """Channels per attention head."""
+    norm_num_groups: int = 8
+    """GroupNorm groups; must divide every entry of block_out_channels."""
+    num_train_timesteps: int = 1000
+    """DDPM timesteps T."""
+    beta_schedule: str = "squaredcos_cap_v2"
+    """Noise schedule; the cosine schedule spends fewer steps on pure noise, which matters at low resolution."""
+
+    def __post_init__(self) -> None:
+        self.categories = tuple(self.categories)
+        self.block_out_channels = tuple(int(c) for c in self.block_out_channels)
+        if len(self.categories) == 0:
+            raise ValueError("TinyPriorConfig.categories is empty: give at least one category name")
+        if len(set(self.categories)) != len(self.categories):
+            raise ValueError(f"TinyPriorConfig.categories has duplicates: {self.categories}")
+        levels = len(self.block_out_channels)
+        if not 1 <= self.attention_levels <= levels:
+            raise ValueError(f"attention_levels must be in [1, {levels}], got {self.attention_levels}")
+        if self.image_size % (2 ** (levels - 1)) != 0:
+            raise ValueError(
+                f"image_size {self.image_size} must be divisible by 2^{levels - 1} (one halving per level "
+                f"after the first for block_out_channels={self.block_out_channels})"
+            )
+        bad = [c for c in self.block_out_channels if c % self.norm_num_groups or c % self.attention_head_dim]
+        if bad:
+            raise ValueError(
+                f"channel widths {bad} are not divisible by norm_num_groups={self.norm_num_groups} "
+                f"and attention_head_dim={self.attention_head_dim}"
+            )
+
+    @property
+    def null_class(self) -> int:
+        """Index of the unconditional class (the CFG 'empty prompt')."""
+        return len(self.categories)
+
+    def unet_kwargs(self) -> dict:
+        """Keyword arguments of diffusers.UNet2DModel for this configuration."""
+        levels = len(self.block_out_channels)
+        plain = levels - self.attention_levels
+        down = ("DownBlock2D",) * plain + ("AttnDownBlock2D",) * self.attention_levels
+        up = ("AttnUpBlock2D",) * self.attention_levels + ("UpBlock2D",) * plain
+        return dict(
+            sample_size=self.image_size,
+            in_channels=3,
+            out_channels=3,
+            block_out_channels=self.block_out_channels,
+            layers_per_block=self.layers_per_block,
+            down_block_types=down,
+            up_block_types=up,
+            attention_head_dim=self.attention_head_dim,
+            norm_num_groups=self.norm_num_groups,
+            num_class_embeds=len(self.categories) + 1,
+        )
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["categories"] = list(self.categories)
+        d["block_out_channels"] = list(self.block_out_channels)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "TinyPriorConfig":
+        names = {f.name for f in fields(TinyPriorConfig)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown TinyPriorConfig fields {sorted(unknown)} (file written by a newer version?)")
+        return TinyPriorConfig(**d)
+
+
+@dataclass
+class TinySDSConfig(SDSConfig):
+    """SDS settings of the embedded prior: the paper's form, with a guidance scale suited to this model.
+
+    SD needs s = 100 because text conditioning is weak against its broad image distribution; this
+    model's class embedding already separates the categories it was trained on, and large s drives
+    pixel-space predictions far outside the training range (the ±2 clamp then saturates on most
+    pixels). s is in the official form eps_c + s (eps_c - eps_u), i.e. standard CFG weight 1 + s.
+    """
+
+    guidance_scale: float = 3.0
+    """s for the embedded prior (see the class docstring); the prior report samples with it too."""
+
+
+def default_weights_dir() -> Path:
+    """The directory of the weights shipped inside the package."""
+    return Path(str(resources.files("apap_mi") / "data" / "tiny_prior"))
+
+
+def build_unet(config: TinyPriorConfig, seed: int = 0) -> UNet2DModel:
+    """A freshly initialised UNet for ``config`` (seeded, so tests and training starts are reproducible)."""
+    state = torch.random.get_rng_state()
+    try:
+        torch.manual_seed(seed)
+        return UNet2DModel(**config.unet_kwargs())
+    finally:
+        torch.random.set_rng_state(state)
+
+
+def build_scheduler(config: TinyPriorConfig) -> DDPMScheduler:
+    return DDPMScheduler(num_train_timesteps=config.num_train_timesteps, beta_schedule=config.beta_schedule)
+
+
+def to_model_space(images: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, 3, H, W) images in [0, 1] -> (B, 3, size, size) in [-1, 1], antialiased resize (differentiable)."""
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"expected images of shape (B, 3, H, W), got {tuple(images.shape)}")
+    if images.shape[-2:] != (size, size):
+        images = F_nn.interpolate(images, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    return images * 2.0 - 1.0
+
+
+def add_noise(x0: torch.Tensor, eps: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+    """x_t = sqrt(alpha_bar_t) x0 + sqrt(1 - alpha_bar_t) eps, with alpha_bar (B,) broadcast over pixels."""
+    a = alpha_bar.view(-1, 1, 1, 1)
+    return a.sqrt() * x0 + (1.0 - a).sqrt() * eps
+
+
+def denoising_loss(
+    unet: UNet2DModel,
+    alphas_cumprod: torch.Tensor,
+    x0: torch.Tensor,
+    labels: torch.Tensor,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """The DDPM epsilon-prediction loss E_{t, eps} ||eps_phi(x_t, t, y) - eps||^2 (Sec. 3.2's L_LoRA form).
+
+    x0: (B, 3, S, S) in [-1, 1]; labels: (B,) class indices; t ~ U{0, T-1} per sample.
+    """
+    B = x0.shape[0]
+    T = alphas_cumprod.shape[0]
+    t = torch.randint(0, T, (B,), generator=generator, device="cpu").to(x0.device)
+    eps = torch.randn(x0.shape, generator=generator, device="cpu", dtype=x0.dtype).to(x0.device)
+    x_t = add_noise(x0, eps, alphas_cumprod.to(x0.device, x0.dtype)[t])
+    eps_pred = unet(x_t, t, class_labels=labels).sample
+    return F_nn.mse_loss(eps_pred, eps)
+
+
+class TinyPrior(Prior):
+    """The embedded class-conditional DDPM as an SDS prior.
+
+    ``TinyPrior()`` loads the weights shipped with the package. ``category`` picks the class the SDS
+    conditions on (one of ``config.categories``, else a ValueError); ``None`` uses the null class
+    alone (no guidance). ``object_name`` is the lenient alternative for mesh metadata: it selects the
+    category the name mentions (:func:`match_category`) and the null class when it names none.
+    Call :meth:`set_category` to change it. Weights are frozen; instance adaptation adds LoRA layers
+    on the attention projections.
+    """
+
+    name = "tiny"
+
+    def __init__(
+        self,
+        directory: str | Path | None = None,
+        category: str | None = None,
+        sds: SDSConfig | None = None,
+        device: str | torch.device = "cpu",
+        object_name: str | None = None,
+    ) -> None:
+        directory = Path(directory) if directory is not None else default_weights_dir()
+        config, unet = load_tiny(directory)
+        if category is None and object_name is not None:
+            category = match_category(object_name, config.categories)
+        self._setup(config, unet, category, sds, device)
+
+    @classmethod
+    def from_config(
+        cls,
+        config: TinyPriorConfig,
+        seed: int = 0,
+        category: str | None = None,
+        sds: SDSConfig | None = None,
+        device: str | torch.device = "cpu",
+    ) -> "TinyPrior":
+        """An untrained prior with seeded random weights (for tests and as the start of training)."""
+        self = cls.__new__(cls)
+        self._setup(config, build_unet(config, seed), category, sds, device)
+        return self
+
+    def _setup(self, config, unet, category, sds, device) -> None:
+        self.config = config
+        self.device = torch.device(device)
+        self.unet = unet.to(self.device).eval()
+        self.unet.requires_grad_(False)
+        self.scheduler = build_scheduler(config)
+        self.alphas_cumprod = self.scheduler.alphas_cumprod.to(self.device, torch.float32)
+        self.sds = sds if sds is not None else TinySDSConfig()
+        self.image_size = config.image_size
+        self.category: str | None = None
+        self.set_category(category)
+
+    # -- classes -------------------------------------------------------------------------------------
+    def class_index(self, category: str | None) -> int:
+        """Class index of a category name (case-insensitive); None -> the null class."""
+        if category is None:
+            return self.config.null_class
+        key = category.strip().lower()
+        names = [c.lower() for c in self.config.categories]
+        if key not in names:
+            raise ValueError(
+                f"the embedded prior knows no category {category!r}; it was trained on {list(self.config.categories)}. "
+                f"Pass one of these (e.g. --object {self.config.categories[0]}), or category=None for the "
+                f"unconditional prior"
+            )
+        return names.index(key)
+
+    def set_category(self, category: str | None) -> None:
+        self._label = self.class_index(category)
+        self.category = None if category is None else self.config.categories[self._label]
+
+    # -- the model -----------------------------------------------------------------------------------
+    def predict_noise(self, x_t: torch.Tensor, t: int, label: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(eps_cond, eps_uncond) for x_t (B,3,S,S) at timestep t; one UNet call on the doubled batch."""
+        B = x_t.shape[0]
+        t = torch.full((2 * B,), int(t), device=self.device, dtype=torch.long)
+        labels = torch.tensor([label] * B + [self.config.null_class] * B, device=self.device)
+        eps = self.unet(torch.cat([x_t, x_t]), t, class_labels=labels).sample
+        return eps[:B], eps[B:]
+
+    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """SDS (Eqn. 3): grad = w(t) (eps_hat(x_t; y, t) - eps), w(t) = 1 - alpha_bar_t, clamped.
+
+        images: (B, 3, H, W) in [0, 1] on the prior's device, resized to image_size. Returns the
+        surrogate loss whose gradient w.r.t. x0 = 2 image - 1 is grad / x0.numel() (see sds_surrogate).
+        """
+        x0 = to_model_space(images.to(self.device, torch.float32), self.image_size)
+        t = sample_timestep(self.config.num_train_timesteps, self.sds, generator)
+        eps = torch.randn(x0.shape, generator=generator, device="cpu").to(self.device)
+        alpha_bar = self.alphas_cumprod[t]
+        with torch.no_grad():
+            x_t = add_noise(x0.detach(), eps, alpha_bar.expand(x0.shape[0]))
+            eps_c, eps_u = self.predict_noise(x_t, t, self._label)
+            eps_hat = guided_noise(eps_c, eps_u, self.sds.guidance_scale) if self._label != self.config.null_class else eps_u
+            grad = sds_gradient(eps_hat, eps, alpha_bar, self.sds.grad_clip)
+        return sds_surrogate(x0, grad)
+
+    def denoising_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Denoising loss of (B, 3, H, W) images in [0, 1] under the current category."""
+        x0 = to_model_space(images.to(self.device, torch.float32), self.image_size)
+        labels = torch.full((x0.shape[0],), self._label, device=self.device)
+        return denoising_loss(self.unet, self.alphas_cumprod, x0, labels, generator)
+
+    def sample(
+        self,
+        labels: list[int] | torch.Tensor,
+        steps: int = 50,
+        guidance_scale: float | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """DDIM samples (eta = 0) for class indices ``labels``; returns (B, 3, S, S) images in [0, 1].
+
+        CFG in the same official form as SDS; guidance_scale defaults to the SDS setting.
+        """
+        s = self.sds.guidance_scale if guidance_scale is None else guidance_scale
+        return ddim_sample(self.unet, self.config, labels, steps, s, generator)
+
+    def save(self, directory: str | Path, extra: dict | None = None) -> None:
+        """Write the base weights + config (the layout ``TinyPrior(directory)`` loads)."""
+        save_tiny(directory, self.config, self.unet, extra)
+
+
+@torch.no_grad()
+def ddim_sample(
+    unet: UNet2DModel,
+    config: TinyPriorConfig,
+    labels: list[int] | torch.Tensor,
+    steps: int,
+    guidance_scale: float,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Deterministic DDIM sampling with CFG eps_c + s (eps_c - eps_u); (B, 3, S, S) in [0, 1] on the CPU.
+
+    Labels equal to the null class are sampled unconditionally.
+    """
+    device = next(unet.parameters()).device
+    labels = torch.as_tensor(labels).long().to(device)
+    B, S = labels.shape[0], config.image_size
+    ddim = DDIMScheduler.from_config(build_scheduler(config).config)
+    ddim.set_timesteps(steps)
+    x = torch.randn((B, 3, S, S), generator=generator).to(device)
+    null = torch.full_like(labels, config.null_class)
+    uncond = (labels == config.null_class).view(-1, 1, 1, 1)
+    was_training = unet.training
+    unet.eval()
+    for t in ddim.timesteps:
+        tt = torch.full((2 * B,), int(t), device=device)
+        eps = unet(torch.cat([x, x]), tt, class_labels=torch.cat([labels, null])).sample
+        eps_c, eps_u = eps[:B], eps[B:]
+        eps_hat = torch.where(uncond, eps_u, guided_noise(eps_c, eps_u, guidance_scale))
+        x = ddim.step(eps_hat, t, x).prev_sample
+    unet.train(was_training)
+    return ((x.clamp(-1, 1) + 1) / 2).cpu()
+
+
+def match_category(object_name: str | None, categories: tuple[str, ...]) -> str | None:
+    """The category an object name refers to, or None.
+
+    Case-insensitive; matches the whole name ("Table") or one of its words ("dining_table",
+    "table 3", "tables"), so APAP-Synth object names and everyday names map to their class.
+    """
+    if not object_name:
+        return None
+    words = [w for w in re.split(r"[^a-z]+", object_name.lower()) if w]
+    for c in categories:
+        key = c.lower()
+        if object_name.strip().lower() == key or key in words or key + "s" in words:
+            return c
+    return None
+
+
+def save_tiny(directory: str | Path, config: TinyPriorConfig, unet: UNet2DModel, extra: dict | None = None) -> None:
+    """``directory/unet.safetensors`` + ``directory/config.json`` ({format, model: config, training: extra})."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in unet.state_dict().items()}
+    save_file(state, str(directory / WEIGHTS_FILE))
+    meta = {"format": FORMAT_VERSION, "model": config.to_dict(), "training": extra or {}}
+    (directory / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def load_tiny(directory: str | Path) -> tuple[TinyPriorConfig, UNet2DModel]:
+    """Read a directory written by :func:`save_tiny`; clear errors when files are missing or mismatched."""
+    directory = Path(directory)
+    cfg_path, w_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
+    missing = [p.name for p in (cfg_path, w_path) if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"no embedded-prior weights in {directory} (missing {', '.join(missing)}). The package ships them in "
+            f"apap_mi/data/tiny_prior/; reinstall the package, or train new ones with "
+            f"`apap-mi train-prior --out DIR` and pass that DIR's `final/` folder"
+        )
+    meta = json.loads(cfg_path.read_text())
+    if meta.get("format") != FORMAT_VERSION:
+        raise ValueError(f"{cfg_path}: format {meta.get('format')!r}, this version reads format {FORMAT_VERSION}")
+    config = TinyPriorConfig.from_dict(meta["model"])
+    unet = build_unet(config)
+    state = load_file(str(w_path))
+    try:
+        unet.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise ValueError(f"{w_path} does not match the architecture in {cfg_path}: {exc}") from None
+    return config, unet

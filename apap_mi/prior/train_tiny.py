@@ -1,0 +1,464 @@
+"""Training data and training loop of the embedded prior (:mod:`apap_mi.prior.tiny`).
+
+Data: unlit renders of APAP-Synth family samples in the looks and camera views the optimiser uses
+(2D: the side view of the planar 2D mesh from the '2d' rig; 3D: the four canonical views of the 3D
+mesh from the '3d' rig), rendered forward only, over black, with their coverage masks, so a random
+background colour is composited at every step (as the optimiser does). Cached as ``.npz``.
+
+Training: the DDPM epsilon loss with AdamW, linear warm-up then cosine decay, an EMA of the weights
+(the EMA is what ships), horizontal flips, and class dropout to the null class for classifier-free
+guidance. Checkpoints hold everything needed to resume bit-for-bit (weights, EMA, optimiser, RNG).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+import torch.nn.functional as F_nn
+
+from apap_mi.prior.tiny import TinyPriorConfig, add_noise, build_scheduler, build_unet, save_tiny
+
+# Seed ranges of APAP-Synth family samples. Disjoint, so the prior never trains on the shapes that
+# the reference set (k-NN GIQA) or the benchmark edits are drawn from.
+TRAIN_SEEDS = range(0, 10_000)
+"""Seeds whose renders train the embedded prior."""
+REFERENCE_SEEDS = range(10_000, 11_000)
+"""Seeds of the reference set (held-out denoising loss, GIQA reference renders)."""
+BENCHMARK_SEED_START = 20_000
+"""First seed of benchmark edits; every benchmark seed is >= this."""
+
+CHECKPOINT_FILE = "checkpoint.pt"
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class RenderSet:
+    """Renders over black with coverage masks, ready to composite.
+
+    images: (N, S, S, 3) uint8; masks: (N, S, S) uint8 (255 = covered); labels: (N,) int64 class
+    index into ``categories``; seeds, views: (N,) int64; kinds: (N,) '2d' or '3d'.
+    """
+
+    images: np.ndarray
+    masks: np.ndarray
+    labels: np.ndarray
+    seeds: np.ndarray
+    views: np.ndarray
+    kinds: np.ndarray
+    categories: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        n = len(self.images)
+        if self.images.ndim != 4 or self.images.shape[-1] != 3 or self.images.dtype != np.uint8:
+            raise ValueError(f"images must be (N, S, S, 3) uint8, got {self.images.shape} {self.images.dtype}")
+        if self.masks.shape != self.images.shape[:3]:
+            raise ValueError(f"masks {self.masks.shape} do not match images {self.images.shape}")
+        for name in ("labels", "seeds", "views", "kinds"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name} has {len(getattr(self, name))} entries for {n} images")
+        if n and (self.labels.min() < 0 or self.labels.max() >= len(self.categories)):
+            raise ValueError(f"labels out of range for {len(self.categories)} categories")
+        self.categories = tuple(self.categories)
+
+    @property
+    def image_size(self) -> int:
+        return int(self.images.shape[1])
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def save(self, path: str | Path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(
+            tmp, images=self.images, masks=self.masks, labels=self.labels, seeds=self.seeds,
+            views=self.views, kinds=self.kinds.astype("U2"), categories=np.array(self.categories),
+        )
+        tmp.replace(path)
+
+    @staticmethod
+    def load(path: str | Path) -> "RenderSet":
+        with np.load(path) as z:
+            return RenderSet(
+                images=z["images"], masks=z["masks"], labels=z["labels"].astype(np.int64),
+                seeds=z["seeds"].astype(np.int64), views=z["views"].astype(np.int64),
+                kinds=z["kinds"], categories=tuple(str(c) for c in z["categories"]),
+            )
+
+    def subset(self, index: np.ndarray) -> "RenderSet":
+        return RenderSet(self.images[index], self.masks[index], self.labels[index], self.seeds[index],
+                         self.views[index], self.kinds[index], self.categories)
+
+
+def downsample(rgb: torch.Tensor, mask: torch.Tensor, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) and (H, W) float renders -> (size, size, 3), (size, size) uint8, antialiased.
+
+    Uses the same bilinear antialiased resize as the prior applies to the optimiser's renders.
+    """
+    x = torch.cat([rgb.permute(2, 0, 1), mask[None]], dim=0)[None].float()
+    if x.shape[-1] != size or x.shape[-2] != size:
+        x = F_nn.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    x = (x[0].clamp(0, 1) * 255.0).round().to(torch.uint8)
+    return x[:3].permute(1, 2, 0).numpy(), x[3].numpy()
+
+
+RenderFn = Callable[[str, int], list[tuple[str, int, torch.Tensor, torch.Tensor]]]
+"""render(category, seed) -> [(kind, view, rgb (H,W,3), mask (H,W)), ...]."""
+
+
+def synth_renderer(resolution: int, spp: int, kinds: tuple[str, ...] = ("2d", "3d")) -> RenderFn:
+    """Renders of one APAP-Synth sample as the optimiser sees it: unlit, forward only.
+
+    '2d': the planar 2D version of the sample from the '2d' rig (one view); '3d': the 3D mesh from
+    the four canonical views of the '3d' rig.
+    """
+    from apap_mi import synth
+    from apap_mi.render import Renderer
+
+    def render(category: str, seed: int):
+        family = synth.family(category)
+        params = family.sample(seed)
+        out = []
+        for kind in kinds:
+            mesh = family.build(params) if kind == "3d" else family.build_2d(params)
+            renderer = Renderer(mesh, views=kind, resolution=resolution, spp=spp, look="unlit")
+            V = torch.as_tensor(mesh.V, dtype=torch.float32)
+            with torch.no_grad():
+                for view in range(renderer.num_views):
+                    rgb, mask = renderer(V.detach(), view=view, seed=seed, need_mask=True)
+                    out.append((kind, view, rgb.detach(), mask.detach()))
+        return out
+
+    return render
+
+
+def generate_renders(
+    categories: Iterable[str],
+    seeds: Iterable[int],
+    render: RenderFn,
+    image_size: int,
+    progress: bool = True,
+) -> RenderSet:
+    """Render every (category, seed) with ``render`` and downsample to ``image_size``."""
+    from tqdm import tqdm
+
+    categories = tuple(categories)
+    seeds = list(seeds)
+    images, masks, labels, seed_col, views, kinds = [], [], [], [], [], []
+    jobs = [(c, s) for c in range(len(categories)) for s in seeds]
+    for c, s in tqdm(jobs, desc="rendering", disable=not progress, dynamic_ncols=True):
+        for kind, view, rgb, mask in render(categories[c], s):
+            im, m = downsample(rgb, mask, image_size)
+            images.append(im), masks.append(m), labels.append(c), seed_col.append(s)
+            views.append(view), kinds.append(kind)
+    S = image_size
+    return RenderSet(
+        images=np.stack(images) if images else np.zeros((0, S, S, 3), np.uint8),
+        masks=np.stack(masks) if masks else np.zeros((0, S, S), np.uint8),
+        labels=np.array(labels, np.int64), seeds=np.array(seed_col, np.int64), views=np.array(views, np.int64),
+        kinds=np.array(kinds, dtype="U2"), categories=categories,
+    )
+
+
+def composite_batch(
+    images: torch.Tensor, masks: torch.Tensor, generator: torch.Generator, flip: bool
+) -> torch.Tensor:
+    """uint8 (B,S,S,3) renders + (B,S,S) masks -> (B,3,S,S) in [-1,1] over random background colours.
+
+    The background is uniform in RGB per image; with ``flip`` each image is mirrored left-right with
+    probability 1/2 (side views of these objects are plausible either way round).
+    """
+    rgb = images.permute(0, 3, 1, 2).float() / 255.0
+    m = masks[:, None].float() / 255.0
+    bg = torch.rand((rgb.shape[0], 3), generator=generator)
+    x = rgb + (1.0 - m) * bg.view(-1, 3, 1, 1)
+    if flip:
+        mirror = torch.rand((rgb.shape[0],), generator=generator) < 0.5
+        x = torch.where(mirror.view(-1, 1, 1, 1), x.flip(-1), x)
+    return x * 2.0 - 1.0
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class TrainConfig:
+    """Optimisation settings of ``apap-mi train-prior``."""
+
+    steps: int = 7000
+    """Optimiser steps (batch_size images each)."""
+    batch_size: int = 32
+    """Images per step."""
+    lr: float = 1e-3
+    """Peak AdamW learning rate."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    warmup_steps: int = 200
+    """Linear learning-rate warm-up; then cosine decay to lr * final_lr_fraction."""
+    final_lr_fraction: float = 0.1
+    """Learning rate at the last step, relative to lr."""
+    ema_decay: float = 0.999
+    """EMA decay of the shipped weights (ramped up as (1 + k) / (10 + k) early on); 0 disables EMA."""
+    class_dropout: float = 0.1
+    """Probability that a training label is replaced by the null class (CFG training)."""
+    flip: bool = True
+    """Random horizontal flips."""
+    grad_clip_norm: float = 1.0
+    """Gradient-norm clip per step."""
+    checkpoint_every: int = 250
+    """Steps between checkpoints, held-out evaluations, loss-curve and sample-grid updates."""
+    eval_timesteps: tuple[int, ...] = (50, 200, 400, 600, 800, 950)
+    """Fixed timesteps of the held-out evaluation (each image at each t, fixed noise)."""
+    eval_images: int = 256
+    """At most this many images from each evaluation set (train subset and held-out)."""
+    seed: int = 0
+    """Seed of initialisation, batches, noise, backgrounds and flips."""
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Learning-rate multiplier at ``step`` (0-based): warm-up then cosine to final_lr_fraction."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    span = max(1, cfg.steps - cfg.warmup_steps)
+    p = min(1.0, (step - cfg.warmup_steps) / span)
+    return cfg.final_lr_fraction + (1 - cfg.final_lr_fraction) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+@torch.no_grad()
+def evaluate_loss(
+    unet, alphas_cumprod: torch.Tensor, data: RenderSet, timesteps: Iterable[int], max_images: int,
+    seed: int = 1234, batch_size: int = 64,
+) -> float:
+    """Mean epsilon MSE over fixed (image, t, noise, background) tuples; comparable across runs.
+
+    Conditional on the true label. Uses the first ``max_images`` of a seeded permutation of ``data``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    order = torch.randperm(len(data), generator=g)[:max_images].numpy()
+    images = torch.from_numpy(data.images[order])
+    masks = torch.from_numpy(data.masks[order])
+    labels = torch.from_numpy(data.labels[order])
+    device = next(unet.parameters()).device
+    was_training = unet.training
+    unet.eval()
+    total, count = 0.0, 0
+    for t in timesteps:
+        for i in range(0, len(order), batch_size):
+            x0 = composite_batch(images[i:i + batch_size], masks[i:i + batch_size], g, flip=False).to(device)
+            eps = torch.randn(x0.shape, generator=g).to(device)
+            tt = torch.full((x0.shape[0],), int(t), device=device)
+            x_t = add_noise(x0, eps, alphas_cumprod.to(device)[tt])
+            pred = unet(x_t, tt, class_labels=labels[i:i + batch_size].to(device)).sample
+            total += F_nn.mse_loss(pred, eps, reduction="sum").item()
+            count += eps.numel()
+    unet.train(was_training)
+    return total / max(count, 1)
+
+
+@dataclass
+class TrainState:
+    """What a checkpoint holds besides tensors: progress and history."""
+
+    step: int = 0
+    seconds: float = 0.0
+    train_loss: list[float] = field(default_factory=list)
+    evals: list[dict] = field(default_factory=list)
+
+
+def _ema_update(ema, model, decay: float) -> None:
+    for e, p in zip(ema.parameters(), model.parameters()):
+        e.lerp_(p.detach(), 1.0 - decay)
+    for e, b in zip(ema.buffers(), model.buffers()):
+        e.copy_(b)
+
+
+def train(
+    out_dir: str | Path,
+    data: RenderSet,
+    heldout: RenderSet | None,
+    model_cfg: TinyPriorConfig,
+    cfg: TrainConfig,
+    resume: bool = False,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+    on_checkpoint: Callable[[int, torch.nn.Module], None] | None = None,
+    stop_after: int | None = None,
+) -> TrainState:
+    """Train (or resume) the embedded prior; writes checkpoint, log, loss curve and ``final/`` to out_dir.
+
+    ``final/`` holds the EMA weights in the layout :class:`~apap_mi.prior.tiny.TinyPrior` loads.
+    ``stop_after`` ends the run after that many steps of this call (a resumable pause, for tests).
+    ``on_checkpoint(step, ema_unet)`` runs after each checkpoint (e.g. to draw a sample grid).
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if data.categories != model_cfg.categories:
+        raise ValueError(f"data categories {data.categories} differ from the model's {model_cfg.categories}")
+    if data.image_size != model_cfg.image_size:
+        raise ValueError(f"data is {data.image_size}px but the model works at {model_cfg.image_size}px: "
+                         f"regenerate the data or set image_size={data.image_size}")
+    if len(data) == 0:
+        raise ValueError("no training images")
+    device = torch.device(device)
+
+    unet = build_unet(model_cfg, cfg.seed).to(device).train()
+    ema = build_unet(model_cfg, cfg.seed).to(device).eval()
+    ema.load_state_dict(unet.state_dict())
+    ema.requires_grad_(False)
+    opt = torch.optim.AdamW(unet.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: lr_factor(k, cfg))
+    gen = torch.Generator().manual_seed(cfg.seed)
+    state = TrainState()
+    alphas_cumprod = build_scheduler(model_cfg).alphas_cumprod.to(device, torch.float32)
+
+    ckpt_path = out / CHECKPOINT_FILE
+    if resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}; start without --resume")
+        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        if ck["model_config"] != model_cfg.to_dict() or ck["train_config"] != _cfg_dict(cfg):
+            raise ValueError(
+                f"{ckpt_path} was written with other settings; resume with the same flags or use a new --out.\n"
+                f"checkpoint model: {ck['model_config']}\nnow: {model_cfg.to_dict()}\n"
+                f"checkpoint train: {ck['train_config']}\nnow: {_cfg_dict(cfg)}"
+            )
+        unet.load_state_dict(ck["unet"])
+        ema.load_state_dict(ck["ema"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["lr_scheduler"])
+        gen.set_state(ck["generator"])
+        state = TrainState(**ck["state"])
+    elif ckpt_path.exists():
+        raise FileExistsError(f"{ckpt_path} exists: pass --resume to continue it, or choose a new --out")
+
+    images = torch.from_numpy(data.images)
+    masks = torch.from_numpy(data.masks)
+    labels = torch.from_numpy(data.labels)
+    T = model_cfg.num_train_timesteps
+    end = cfg.steps if stop_after is None else min(cfg.steps, state.step + stop_after)
+    bar = tqdm(total=cfg.steps, initial=state.step, desc="train-prior", disable=not progress, dynamic_ncols=True)
+    t_start = time.perf_counter() - state.seconds
+    while state.step < end:
+        idx = torch.randint(0, len(data), (cfg.batch_size,), generator=gen)
+        x0 = composite_batch(images[idx], masks[idx], gen, cfg.flip).to(device)
+        y = labels[idx].clone()
+        y[torch.rand((cfg.batch_size,), generator=gen) < cfg.class_dropout] = model_cfg.null_class
+        t = torch.randint(0, T, (cfg.batch_size,), generator=gen)
+        eps = torch.randn(x0.shape, generator=gen)
+        x_t = add_noise(x0, eps.to(device), alphas_cumprod[t.to(device)])
+        loss = F_nn.mse_loss(unet(x_t, t.to(device), class_labels=y.to(device)).sample, eps.to(device))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(unet.parameters(), cfg.grad_clip_norm)
+        opt.step()
+        sched.step()
+        state.step += 1
+        if cfg.ema_decay > 0:
+            _ema_update(ema, unet, min(cfg.ema_decay, (1 + state.step) / (10 + state.step)))
+        else:
+            ema.load_state_dict(unet.state_dict())
+        state.train_loss.append(float(loss.item()))
+        state.seconds = time.perf_counter() - t_start
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(state.train_loss[-50:]):.4f}", lr=f"{sched.get_last_lr()[0]:.1e}")
+        if state.step % cfg.checkpoint_every == 0 or state.step == cfg.steps:
+            _checkpoint(out, unet, ema, opt, sched, gen, state, model_cfg, cfg, data, heldout, alphas_cumprod)
+            if on_checkpoint is not None:
+                on_checkpoint(state.step, ema)
+    bar.close()
+    if state.step % cfg.checkpoint_every and state.step != cfg.steps:  # a pause between checkpoints
+        _checkpoint(out, unet, ema, opt, sched, gen, state, model_cfg, cfg, data, heldout, alphas_cumprod)
+    if state.step == cfg.steps:
+        summary = {
+            "steps": state.step, "batch_size": cfg.batch_size, "minutes": state.seconds / 60,
+            "seconds_per_step": state.seconds / max(1, state.step),
+            "train_images": len(data), "heldout_images": 0 if heldout is None else len(heldout),
+            "final_eval": state.evals[-1] if state.evals else None,
+            "parameters": sum(p.numel() for p in ema.parameters()),
+            "train_config": _cfg_dict(cfg),
+            "seeds": {"train": [TRAIN_SEEDS.start, TRAIN_SEEDS.stop], "reference": [REFERENCE_SEEDS.start, REFERENCE_SEEDS.stop]},
+        }
+        save_tiny(out / "final", model_cfg, ema, extra=summary)
+    return state
+
+
+def _cfg_dict(cfg: TrainConfig) -> dict:
+    d = asdict(cfg)
+    d["eval_timesteps"] = list(cfg.eval_timesteps)
+    return d
+
+
+def _checkpoint(out, unet, ema, opt, sched, gen, state, model_cfg, cfg, data, heldout, alphas_cumprod) -> None:
+    record = {"step": state.step, "minutes": state.seconds / 60,
+              "train_loss_mean50": float(np.mean(state.train_loss[-50:]))}
+    if not state.evals or state.evals[-1]["step"] != state.step:
+        record["train_eval"] = evaluate_loss(ema, alphas_cumprod, data, cfg.eval_timesteps, cfg.eval_images)
+        if heldout is not None and len(heldout):
+            record["heldout_eval"] = evaluate_loss(ema, alphas_cumprod, heldout, cfg.eval_timesteps, cfg.eval_images)
+        state.evals.append(record)
+    ck = {
+        "unet": unet.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
+        "lr_scheduler": sched.state_dict(), "generator": gen.get_state(), "state": asdict(state),
+        "model_config": model_cfg.to_dict(), "train_config": _cfg_dict(cfg),
+    }
+    tmp = out / (CHECKPOINT_FILE + ".tmp")
+    torch.save(ck, tmp)
+    tmp.replace(out / CHECKPOINT_FILE)
+    with open(out / "log.jsonl", "a") as f:
+        f.write(json.dumps(state.evals[-1]) + "\n")
+    plot_losses(state, out / "loss.png")
+
+
+def plot_losses(state: TrainState, path: str | Path) -> None:
+    """Training loss (running mean over 50 steps) and the fixed-protocol evaluations, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    losses = np.asarray(state.train_loss)
+    if len(losses):
+        k = min(50, len(losses))
+        smooth = np.convolve(losses, np.ones(k) / k, mode="valid")
+        ax.plot(np.arange(k, len(losses) + 1), smooth, lw=1, label="train (batch, mean of 50)")
+    steps = [e["step"] for e in state.evals]
+    for key, label in (("train_eval", "train subset, EMA, fixed t/noise"), ("heldout_eval", "held-out, EMA, fixed t/noise")):
+        pts = [(s, e[key]) for s, e in zip(steps, state.evals) if key in e]
+        if pts:
+            ax.plot(*zip(*pts), "o-", ms=3, label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("epsilon MSE")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def image_grid(images: torch.Tensor, nrow: int, scale: int = 1, pad: int = 1) -> np.ndarray:
+    """(N, 3, S, S) images in [0, 1] -> (H, W, 3) uint8 grid, ``nrow`` images per row, upscaled ``scale``x."""
+    N, _, S, _ = images.shape
+    rows = math.ceil(N / nrow)
+    x = images.clamp(0, 1)
+    if scale > 1:
+        x = F_nn.interpolate(x, scale_factor=scale, mode="nearest")
+    s = S * scale
+    grid = torch.ones((3, rows * (s + pad) + pad, nrow * (s + pad) + pad))
+    for i in range(N):
+        r, c = divmod(i, nrow)
+        grid[:, pad + r * (s + pad): pad + r * (s + pad) + s, pad + c * (s + pad): pad + c * (s + pad) + s] = x[i]
+    return (grid.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)

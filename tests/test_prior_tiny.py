@@ -1,0 +1,243 @@
+"""The embedded DDPM prior: config checks, SDS against a direct computation, save/load, training and
+resume, the train-prior command, and the weights shipped with the package."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from apap_mi.prior.base import SDSConfig, guided_noise
+from apap_mi.prior.tiny import (
+    TinyPrior,
+    TinyPriorConfig,
+    default_weights_dir,
+    load_tiny,
+    match_category,
+    save_tiny,
+)
+from apap_mi.prior.train_tiny import (
+    REFERENCE_SEEDS,
+    TRAIN_SEEDS,
+    BENCHMARK_SEED_START,
+    RenderSet,
+    TrainConfig,
+    composite_batch,
+    evaluate_loss,
+    lr_factor,
+    train,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """These models are tiny: on a loaded 2-core machine one thread is several times faster than two."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_config(categories=("table", "mug")) -> TinyPriorConfig:
+    return TinyPriorConfig(categories=categories, image_size=8, block_out_channels=(8, 16), norm_num_groups=4,
+                           attention_head_dim=8, attention_levels=1)
+
+
+def toy_renders(n_per_class: int, size: int = 8, seed: int = 0) -> RenderSet:
+    """Class 0: a bright box in the lower half; class 1: a dark disc in the centre. Over black + masks."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size]
+    images, masks, labels = [], [], []
+    for c in range(2):
+        for _ in range(n_per_class):
+            if c == 0:
+                w = rng.integers(2, size // 2)
+                m = (yy >= size // 2) & (np.abs(xx - size / 2 + 0.5) < w)
+                col = np.array([220, 180, 60])
+            else:
+                r = rng.uniform(1.5, size / 3)
+                m = (yy - size / 2 + 0.5) ** 2 + (xx - size / 2 + 0.5) ** 2 < r * r
+                col = np.array([40, 60, 160])
+            masks.append((m * 255).astype(np.uint8))
+            images.append((m[..., None] * col).astype(np.uint8))
+            labels.append(c)
+    n = len(images)
+    return RenderSet(np.stack(images), np.stack(masks), np.array(labels), np.arange(n), np.zeros(n, np.int64),
+                     np.array(["2d"] * n), ("table", "mug"))
+
+
+# -- configuration and classes ---------------------------------------------------------------------
+def test_config_rejects_bad_widths_and_sizes():
+    with pytest.raises(ValueError, match="divisible by norm_num_groups"):
+        TinyPriorConfig(block_out_channels=(12, 32), norm_num_groups=8, attention_head_dim=4, image_size=8)
+    with pytest.raises(ValueError, match="image_size 10 must be divisible"):
+        TinyPriorConfig(block_out_channels=(8, 16, 16), norm_num_groups=4, attention_head_dim=8, image_size=10)
+    with pytest.raises(ValueError, match="duplicates"):
+        TinyPriorConfig(categories=("a", "a"))
+
+
+def test_categories_and_null_class():
+    prior = TinyPrior.from_config(tiny_config())
+    assert prior.class_index("Mug") == 1 and prior.class_index(None) == 2 == prior.config.null_class
+    with pytest.raises(ValueError, match="trained on \\['table', 'mug'\\]"):
+        prior.set_category("giraffe")
+    assert match_category("dining_table_03", ("table", "mug")) == "table"
+    assert match_category("Mugs", ("table", "mug")) == "mug"
+    assert match_category("giraffe", ("table", "mug")) is None
+
+
+def test_seed_ranges_are_disjoint():
+    assert TRAIN_SEEDS.stop <= REFERENCE_SEEDS.start and REFERENCE_SEEDS.stop <= BENCHMARK_SEED_START
+
+
+# -- SDS --------------------------------------------------------------------------------------------
+def test_sds_gradient_matches_direct_computation():
+    """d L / d image == 2 w(t)(eps_hat - eps) / numel, recomputed with separate cond/uncond UNet calls."""
+    cfg = tiny_config()
+    sds = SDSConfig(guidance_scale=2.5, grad_clip=0.3)  # a small clip so the clamp is exercised
+    prior = TinyPrior.from_config(cfg, seed=3, category="mug", sds=sds)
+    images = torch.rand(2, 3, 8, 8, generator=torch.Generator().manual_seed(1), requires_grad=True)
+    prior.sds_loss(images, generator=torch.Generator().manual_seed(7)).backward()
+
+    g = torch.Generator().manual_seed(7)
+    T = cfg.num_train_timesteps
+    t = int(torch.randint(round(sds.t_min * T), round(sds.t_max * T) + 1, (1,), generator=g))
+    eps = torch.randn((2, 3, 8, 8), generator=g)
+    ab = prior.scheduler.alphas_cumprod[t]
+    x0 = images.detach() * 2 - 1
+    x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * eps
+    tt = torch.full((2,), t)
+    with torch.no_grad():
+        e_c = prior.unet(x_t, tt, class_labels=torch.tensor([1, 1])).sample
+        e_u = prior.unet(x_t, tt, class_labels=torch.tensor([2, 2])).sample
+    expected = ((1 - ab) * (guided_noise(e_c, e_u, 2.5) - eps)).clamp(-0.3, 0.3)
+    assert (expected.abs() == 0.3).any() and (expected.abs() < 0.3).any()
+    scale = 2 / expected.numel()  # d x0 / d image = 2, and the surrogate's mean divides by numel
+    # batched (cond, uncond) vs separate UNet calls differ by float32 rounding only
+    torch.testing.assert_close(images.grad, scale * expected, rtol=0, atol=scale * 0.3 * 1e-4)
+
+
+def test_sds_gradient_reaches_a_larger_render_through_the_resize():
+    prior = TinyPrior.from_config(tiny_config(), category="table")
+    images = torch.rand(1, 3, 32, 32, requires_grad=True)
+    prior.sds_loss(images, generator=torch.Generator().manual_seed(0)).backward()
+    assert torch.isfinite(images.grad).all() and images.grad.abs().sum() > 0
+    assert not any(p.requires_grad for p in prior.unet.parameters())  # the prior itself is frozen
+
+
+def test_sds_rejects_wrong_shape():
+    prior = TinyPrior.from_config(tiny_config())
+    with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
+        prior.sds_loss(torch.rand(3, 8, 8))
+
+
+# -- save / load ------------------------------------------------------------------------------------
+def test_save_load_gives_identical_outputs(tmp_path):
+    prior = TinyPrior.from_config(tiny_config(), seed=5)
+    prior.save(tmp_path / "w", extra={"note": "test"})
+    loaded = TinyPrior(tmp_path / "w", category="table")
+    x = torch.randn(2, 3, 8, 8)
+    t = torch.tensor([10, 900])
+    y = torch.tensor([0, 2])
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.unet(x, t, class_labels=y).sample, prior.unet(x, t, class_labels=y).sample,
+                                   rtol=0, atol=0)
+    assert loaded.config == prior.config
+    assert json.loads((tmp_path / "w" / "config.json").read_text())["training"] == {"note": "test"}
+
+
+def test_missing_weights_error_says_where_and_how(tmp_path):
+    with pytest.raises(FileNotFoundError, match="train-prior"):
+        TinyPrior(tmp_path)
+
+
+def test_mismatched_weights_are_reported(tmp_path):
+    save_tiny(tmp_path, tiny_config(), TinyPrior.from_config(tiny_config(("a", "b", "c"))).unet)
+    with pytest.raises(ValueError, match="does not match the architecture"):
+        load_tiny(tmp_path)
+
+
+# -- training ---------------------------------------------------------------------------------------
+def test_composite_batch_backgrounds_and_flips():
+    data = toy_renders(2)
+    imgs, masks = torch.from_numpy(data.images), torch.from_numpy(data.masks)
+    g = torch.Generator().manual_seed(0)
+    x = composite_batch(imgs, masks, g, flip=False)
+    bg = torch.rand((4, 3), generator=torch.Generator().manual_seed(0)) * 2 - 1
+    covered = masks[:, None].expand(-1, 3, -1, -1) == 255
+    torch.testing.assert_close(x[covered], (imgs.permute(0, 3, 1, 2).float() / 255 * 2 - 1)[covered])
+    torch.testing.assert_close(x.permute(0, 2, 3, 1)[masks == 0], bg[:, None, None].expand(-1, 8, 8, -1)[masks == 0])
+    # flips mirror whole images: each output equals the unflipped composite or its mirror
+    xf = composite_batch(imgs, masks, torch.Generator().manual_seed(0), flip=True)
+    for a, b in zip(x, xf):
+        assert torch.equal(a, b) or torch.equal(a.flip(-1), b)
+
+
+def test_lr_schedule_warms_up_and_decays():
+    cfg = TrainConfig(steps=100, warmup_steps=10, final_lr_fraction=0.1)
+    assert lr_factor(0, cfg) == pytest.approx(0.1) and lr_factor(9, cfg) == pytest.approx(1.0)
+    assert lr_factor(99, cfg) == pytest.approx(0.1, abs=0.01) and lr_factor(50, cfg) < 1.0
+
+
+def test_training_lowers_the_heldout_loss(tmp_path):
+    data, heldout = toy_renders(16, seed=0), toy_renders(4, seed=1)
+    cfg = TrainConfig(steps=60, batch_size=16, lr=3e-3, warmup_steps=5, ema_decay=0.0, checkpoint_every=60,
+                      eval_timesteps=(100, 500), eval_images=8)
+    model_cfg = tiny_config()
+    untrained = TinyPrior.from_config(model_cfg, seed=cfg.seed)
+    before = evaluate_loss(untrained.unet, untrained.alphas_cumprod, heldout, cfg.eval_timesteps, 8)
+    state = train(tmp_path, data, heldout, model_cfg, cfg, progress=False)
+    after = state.evals[-1]["heldout_eval"]
+    assert after < 0.7 * before, (before, after)
+    assert (tmp_path / "loss.png").is_file() and (tmp_path / "log.jsonl").is_file()
+    trained = TinyPrior(tmp_path / "final")
+    assert evaluate_loss(trained.unet, trained.alphas_cumprod, heldout, cfg.eval_timesteps, 8) == pytest.approx(after)
+    summary = json.loads((tmp_path / "final" / "config.json").read_text())["training"]
+    assert summary["steps"] == 60 and summary["train_images"] == 32
+
+
+def test_resume_continues_exactly(tmp_path):
+    data = toy_renders(4)
+    cfg = TrainConfig(steps=6, batch_size=4, warmup_steps=2, checkpoint_every=3, eval_timesteps=(500,), eval_images=4)
+    train(tmp_path / "a", data, None, tiny_config(), cfg, progress=False)
+    train(tmp_path / "b", data, None, tiny_config(), cfg, progress=False, stop_after=2)  # pause between checkpoints
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(tmp_path / "b", data, None, tiny_config(), cfg, progress=False)
+    state = train(tmp_path / "b", data, None, tiny_config(), cfg, resume=True, progress=False)
+    assert state.step == 6 and len(state.train_loss) == 6
+    a, b = load_tiny(tmp_path / "a" / "final")[1], load_tiny(tmp_path / "b" / "final")[1]
+    for (k, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(pa, pb), k
+    with pytest.raises(ValueError, match="other settings"):
+        train(tmp_path / "b", data, None, tiny_config(), TrainConfig(steps=7, batch_size=4), resume=True, progress=False)
+
+
+def test_train_prior_command_on_given_data(tmp_path):
+    from apap_mi.cli import main
+
+    toy_renders(4).save(tmp_path / "d.npz")
+    toy_renders(2, seed=1).save(tmp_path / "h.npz")
+    args = ["train-prior", "--out", str(tmp_path / "run"), "--data", str(tmp_path / "d.npz"), "--heldout-data",
+            str(tmp_path / "h.npz"), "--steps", "4", "--batch-size", "4", "--checkpoint-every", "2", "--image-size", "8",
+            "--channels", "8,16", "--norm-groups", "4", "--head-dim", "8", "--no-progress"]
+    assert main(args) == 0
+    for name in ("checkpoint.pt", "loss.png", "samples.png", "log.jsonl", "final/unet.safetensors"):
+        assert (tmp_path / "run" / name).is_file(), name
+    assert len((tmp_path / "run" / "log.jsonl").read_text().splitlines()) == 2
+    prior = TinyPrior(tmp_path / "run" / "final", object_name="mug_01")
+    assert prior.category == "mug"
+
+
+# -- the shipped weights ----------------------------------------------------------------------------
+def test_shipped_prior_loads_and_its_sds_gradient_reaches_the_image():
+    prior = TinyPrior()
+    assert default_weights_dir().joinpath("unet.safetensors").stat().st_size <= 20 * 2**20
+    from apap_mi import synth
+
+    assert set(prior.config.categories) <= set(synth.CATEGORIES)
+    prior.set_category(prior.config.categories[0])
+    images = torch.rand(1, 3, 2 * prior.image_size, 2 * prior.image_size, requires_grad=True)
+    prior.sds_loss(images, generator=torch.Generator().manual_seed(0)).backward()
+    assert torch.isfinite(images.grad).all() and images.grad.abs().sum() > 0
