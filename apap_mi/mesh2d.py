@@ -5,7 +5,8 @@ it are triangulated by a constrained Delaunay triangulation whose boundary follo
 image itself is the texture. Here:
 
     mask        alpha channel, else "object on a near-white background", else a mask file; cleaned to
-                one solid component (largest component, holes filled, specks removed)
+                one solid component (largest component, holes filled, specks removed; ``keep_holes``
+                keeps the holes, as extra boundary loops of the mesh)
     h           sampling spacing chosen so that the mesh has about ``n_vertices`` vertices
     contour     the 0.5 iso-line of the (slightly blurred) mask, resampled every h along its length
     interior    a hexagonal lattice of spacing h, kept at least h/2 inside the mask
@@ -48,6 +49,9 @@ class Mesh2DConfig:
     """With alpha, a pixel is foreground when its alpha exceeds this value."""
     min_speck_fraction: float = 0.001
     """Foreground and background islands smaller than this fraction of the image are removed."""
+    keep_holes: bool = False
+    """Keep holes of the mask (larger than the speck size) as holes of the mesh. The benchmark meshes follow
+    the main contour only, so holes are filled by default."""
     opening_radius: int = 1
     """Radius in pixels of the morphological opening that cuts one-pixel bridges and hairs off the mask."""
     contour_sigma: float = 1.0
@@ -109,7 +113,8 @@ def raw_foreground(rgb: np.ndarray, alpha: np.ndarray | None, config: Mesh2DConf
 
 
 def clean_mask(mask: np.ndarray, config: Mesh2DConfig) -> np.ndarray:
-    """One solid foreground component: opening, largest component, holes filled, specks removed.
+    """One foreground component: opening, largest component, holes filled (all, or with ``keep_holes``
+    only those smaller than the speck size), specks removed.
 
     Args:
         mask: (H, W) bool.
@@ -130,7 +135,13 @@ def clean_mask(mask: np.ndarray, config: Mesh2DConfig) -> np.ndarray:
         )
     sizes = np.bincount(labels.ravel())[1:]
     m = labels == (1 + int(np.argmax(sizes)))
-    m = ndimage.binary_fill_holes(m)
+    filled = ndimage.binary_fill_holes(m)
+    if config.keep_holes:
+        holes, n_holes = ndimage.label(filled & ~m)
+        small = np.flatnonzero(np.bincount(holes.ravel())[1:] < config.min_speck_fraction * m.size) + 1
+        m = m | np.isin(holes, small)
+    else:
+        m = filled
     if m.sum() < max(16, config.min_speck_fraction * m.size):
         raise MeshError(f"the foreground object covers only {int(m.sum())} pixels; it is too small to mesh")
     if m[0, :].all() and m[-1, :].all() and m[:, 0].all() and m[:, -1].all():
@@ -171,10 +182,13 @@ def _resample_closed(C: np.ndarray, n: int) -> np.ndarray:
     return np.stack([np.interp(t, s, C[:, 0]), np.interp(t, s, C[:, 1])], axis=1)
 
 
-def polygon_is_simple(P: np.ndarray) -> bool:
-    """True when no two non-adjacent edges of the closed polygon P (n, 2) cross or touch."""
-    a, b = P, np.roll(P, -1, axis=0)
-    n = len(P)
+def rings_are_simple(rings: list[np.ndarray]) -> bool:
+    """True when no two edges of the closed polygons ``rings`` (each (n_i, 2)) cross or touch, except
+    consecutive edges of one ring at their shared vertex."""
+    starts = np.cumsum([0] + [len(r) for r in rings])
+    ia = np.concatenate([np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])])
+    ib = np.concatenate([np.roll(np.arange(a, b), -1) for a, b in zip(starts[:-1], starts[1:])])
+    X = np.concatenate(rings)
 
     def orient(p, q, r):
         return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
@@ -183,10 +197,10 @@ def polygon_is_simple(P: np.ndarray) -> bool:
         lo, hi = np.minimum(p, q), np.maximum(p, q)
         return np.all((r >= lo) & (r <= hi), axis=-1)
 
-    i, j = np.triu_indices(n, k=2)
-    keep = ~((i == 0) & (j == n - 1))  # first and last edge share a vertex
-    i, j = i[keep], j[keep]
-    A, B, C, D = a[i], b[i], a[j], b[j]
+    i, j = np.triu_indices(len(ia), k=1)
+    share = (ia[i] == ia[j]) | (ia[i] == ib[j]) | (ib[i] == ia[j]) | (ib[i] == ib[j])
+    i, j = i[~share], j[~share]
+    A, B, C, D = X[ia[i]], X[ib[i]], X[ia[j]], X[ib[j]]
     d1, d2, d3, d4 = orient(A, B, C), orient(A, B, D), orient(C, D, A), orient(C, D, B)
     cross = (d1 * d2 < 0) & (d3 * d4 < 0)
     touch = ((d1 == 0) & on_segment(A, B, C)) | ((d2 == 0) & on_segment(A, B, D))
@@ -194,30 +208,9 @@ def polygon_is_simple(P: np.ndarray) -> bool:
     return not bool(np.any(cross | touch))
 
 
-def boundary_polygon(mask: np.ndarray, h: float, sigma: float) -> np.ndarray:
-    """(B, 2) closed outline of the mask (pixel frame, no repeated end point), a vertex every ~h pixels.
-
-    The spacing is halved until the resampled outline does not cross itself (narrow gaps or spikes).
-    """
-    from skimage.filters import gaussian
-    from skimage.measure import find_contours
-
-    field = np.pad(mask.astype(np.float64), 2)  # the outline closes even where the object touches the border
-    if sigma > 0:
-        field = gaussian(field, sigma=sigma)
-    contours = [c for c in find_contours(field, 0.5) if len(c) > 3 and np.allclose(c[0], c[-1])]
-    if not contours:
-        raise MeshError("no closed outline found around the foreground mask")
-    C = max(contours, key=lambda c: np.abs(_signed_area(c)))
-    C = C[:, ::-1] - 2.0 + 0.5  # (row, col) of the padded array -> (x, y) pixel frame
-    length = float(np.linalg.norm(np.diff(C, axis=0), axis=1).sum())
-    step = h
-    while step >= 0.25:
-        P = _resample_closed(C, max(8, int(round(length / step))))
-        if polygon_is_simple(P):
-            return P
-        step *= 0.5
-    raise MeshError("the object's outline crosses itself at every sampling density; smooth or dilate the mask")
+def polygon_is_simple(P: np.ndarray) -> bool:
+    """True when no two non-adjacent edges of the closed polygon P (n, 2) cross or touch."""
+    return rings_are_simple([P])
 
 
 def _signed_area(P: np.ndarray) -> float:
@@ -225,16 +218,53 @@ def _signed_area(P: np.ndarray) -> float:
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
 
 
-def interior_samples(mask: np.ndarray, boundary: np.ndarray, h: float) -> np.ndarray:
-    """(I, 2) hexagonal lattice points of spacing h inside the outline and at least h/2 from the mask edge."""
+def outline_rings(mask: np.ndarray, h: float, sigma: float, min_hole_area: float = np.inf) -> list[np.ndarray]:
+    """Closed outlines of the mask (pixel frame, no repeated end point), a vertex every ~h pixels.
+
+    The first ring is the outer contour; the others are holes of at least ``min_hole_area`` pixels (none by
+    default). The spacing is halved until the resampled rings neither cross themselves nor each other
+    (narrow gaps or spikes).
+    """
+    from skimage.filters import gaussian
+    from skimage.measure import find_contours
+
+    field = np.pad(mask.astype(np.float64), 2)  # the outline closes even where the object touches the border
+    if sigma > 0:
+        field = gaussian(field, sigma=sigma)
+    contours = [c[:, ::-1] - 2.0 + 0.5 for c in find_contours(field, 0.5) if len(c) > 3 and np.allclose(c[0], c[-1])]
+    if not contours:
+        raise MeshError("no closed outline found around the foreground mask")
+    areas = np.array([abs(_signed_area(c)) for c in contours])  # (row, col) padded -> (x, y) pixel frame above
+    order = np.argsort(-areas)
+    chosen = [contours[order[0]]] + [contours[k] for k in order[1:] if areas[k] >= min_hole_area]
+    step = h
+    while step >= 0.25:
+        rings = []
+        for C in chosen:
+            length = float(np.linalg.norm(np.diff(C, axis=0), axis=1).sum())
+            rings.append(_resample_closed(C, max(8, int(round(length / step)))))
+        if rings_are_simple(rings):
+            return rings
+        step *= 0.5
+    raise MeshError("the object's outline crosses itself at every sampling density; smooth or dilate the mask")
+
+
+def boundary_polygon(mask: np.ndarray, h: float, sigma: float) -> np.ndarray:
+    """(B, 2) outer outline of the mask: the first ring of :func:`outline_rings`."""
+    return outline_rings(mask, h, sigma)[0]
+
+
+def interior_samples(mask: np.ndarray, rings: list[np.ndarray], h: float) -> np.ndarray:
+    """(I, 2) hexagonal lattice points of spacing h inside the outer ring, outside the holes, and at least
+    h/2 from the mask's edge."""
     from matplotlib.path import Path as MplPath
     from scipy import ndimage
 
     H, W = mask.shape
     dist = ndimage.distance_transform_edt(mask)
     dy = h * np.sqrt(3.0) / 2.0
-    rows = np.arange(dy / 2, H, dy)
-    rows = [np.stack(np.broadcast_arrays(np.arange((k % 2) * h / 2, W, h), y), axis=1) for k, y in enumerate(rows)]
+    rows = [np.stack(np.broadcast_arrays(np.arange((k % 2) * h / 2, W, h), y), axis=1)
+            for k, y in enumerate(np.arange(dy / 2, H, dy))]
     if not rows:
         return np.zeros((0, 2))
     X = np.concatenate(rows)  # alternate rows shifted by h/2: a hexagonal lattice
@@ -243,26 +273,49 @@ def interior_samples(mask: np.ndarray, boundary: np.ndarray, h: float) -> np.nda
     X = X[dist[ri, ci] >= 0.5 * h + 1.0]
     if len(X) == 0:
         return X
-    return X[MplPath(boundary).contains_points(X, radius=-1e-9)]
+    keep = MplPath(rings[0]).contains_points(X, radius=-1e-9)
+    for hole in rings[1:]:
+        keep &= ~MplPath(hole).contains_points(X)
+    return X[keep]
 
 
-def triangulate_outline(boundary: np.ndarray, interior: np.ndarray, h: float, config: Mesh2DConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Quality constrained Delaunay triangulation of the outline polygon with interior points.
+def _point_inside(ring: np.ndarray) -> np.ndarray:
+    """A point strictly inside the closed polygon ``ring`` (a hole seed for Triangle)."""
+    from matplotlib.path import Path as MplPath
+
+    lo, hi = ring.min(axis=0), ring.max(axis=0)
+    g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 41)[1:-1], np.linspace(lo[1], hi[1], 41)[1:-1]), -1).reshape(-1, 2)
+    g = g[MplPath(ring).contains_points(g)]
+    if len(g) == 0:
+        return ring.mean(axis=0)
+    edge_a, edge_b = ring, np.roll(ring, -1, axis=0)  # the grid point farthest from the ring's edges
+    d = edge_b - edge_a
+    t = np.clip(np.einsum("pek,ek->pe", g[:, None] - edge_a[None], d) / np.einsum("ek,ek->e", d, d), 0, 1)
+    dist = np.linalg.norm(g[:, None] - (edge_a[None] + t[..., None] * d[None]), axis=-1).min(axis=1)
+    return g[int(np.argmax(dist))]
+
+
+def triangulate_outline(rings: list[np.ndarray], interior: np.ndarray, h: float, config: Mesh2DConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Quality constrained Delaunay triangulation of the outline (and its holes) with interior points.
 
     Args:
-        boundary: (B, 2) closed outline, y up.
-        interior: (I, 2) points inside it, y up.
+        rings: closed polygons (n_i, 2), y up; the first is the outline, the others are holes.
+        interior: (I, 2) points inside, y up.
     Returns:
-        X (N, 2) vertex positions (the first B are the outline) and F (F, 3) counter-clockwise triangles.
+        X (N, 2) vertex positions (the rings' points first) and F (F, 3) counter-clockwise triangles.
     """
     import triangle
 
-    B = len(boundary)
-    seg = np.stack([np.arange(B), (np.arange(B) + 1) % B], axis=1)
-    pts = np.concatenate([boundary, interior]) if len(interior) else boundary
+    starts = np.cumsum([0] + [len(r) for r in rings])
+    seg = np.concatenate([np.stack([np.arange(a, b), np.roll(np.arange(a, b), -1)], 1) for a, b in zip(starts[:-1], starts[1:])])
+    pts = np.concatenate([*rings, interior]) if len(interior) else np.concatenate(rings)
+    data = {"vertices": pts, "segments": seg}
+    if len(rings) > 1:
+        data["holes"] = np.stack([_point_inside(r) for r in rings[1:]])
     max_area = config.max_area_factor * np.sqrt(3.0) / 4.0 * h * h
-    # p: keep the outline as segments (and drop everything outside it); q: minimum angle; a: maximum area
-    out = triangle.triangulate({"vertices": pts, "segments": seg}, f"pq{config.min_angle:g}a{max_area:.9g}Q")
+    # p: keep the rings as segments (and drop everything outside the outline and inside holes);
+    # q: minimum angle; a: maximum area; Q: quiet
+    out = triangle.triangulate(data, f"pq{config.min_angle:g}a{max_area:.9g}Q")
     X, F = np.asarray(out["vertices"], dtype=np.float64), np.asarray(out["triangles"], dtype=np.int64)
     used = np.zeros(len(X), dtype=bool)
     used[F.ravel()] = True
@@ -317,10 +370,11 @@ def mesh_from_mask(
         raise ValueError(f"mask {mask.shape} and image {rgb.shape[:2]} differ in size")
     H, W = mask.shape
     h = sample_spacing(mask, config.n_vertices)
-    outline = boundary_polygon(mask, h, config.contour_sigma)
-    inner = interior_samples(mask, outline, h)
-    flip = np.array([1.0, -1.0]), np.array([0.0, float(H)])  # pixel frame (y down) -> y up
-    X, F = triangulate_outline(outline * flip[0] + flip[1], inner * flip[0] + flip[1], h, config)
+    min_hole = config.min_speck_fraction * mask.size if config.keep_holes else np.inf
+    rings = outline_rings(mask, h, config.contour_sigma, min_hole)
+    inner = interior_samples(mask, rings, h)
+    flip, shift = np.array([1.0, -1.0]), np.array([0.0, float(H)])  # pixel frame (y down) -> y up
+    X, F = triangulate_outline([r * flip + shift for r in rings], inner * flip + shift, h, config)
     labels = face_components(F, len(X))
     if labels.max() > 0:
         raise MeshError("the triangulation of the outline fell apart into several pieces; check the mask")
@@ -328,7 +382,8 @@ def mesh_from_mask(
     TC = X / np.array([W, H], dtype=np.float64)  # y up / H is already the OBJ v (0 at the bottom row)
     texture = _pad_with_nearest(rgb, mask) if config.pad_texture else rgb
     mesh = Mesh(V=V, F=F, TC=TC, FTC=F.copy(), texture=texture, name=name, object_name=object_name,
-                log=[f"{len(V)} vertices, {len(F)} triangles, spacing {h:.2f} px"])
+                log=[f"{len(V)} vertices, {len(F)} triangles, spacing {h:.2f} px"
+                     + (f", {len(rings) - 1} holes" if len(rings) > 1 else "")])
     return normalize(mesh)
 
 

@@ -19,6 +19,7 @@ from apap_mi.mesh2d import (
     image_to_mesh,
     mesh_from_mask,
     polygon_is_simple,
+    rings_are_simple,
     suggest_edits,
     triangle_angles,
 )
@@ -147,6 +148,49 @@ def test_real_graphic_on_white():
     assert face_components(mesh.F, len(mesh.V)).max() == 0
 
 
+def euler_characteristic(F) -> int:
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    return int(F.max() + 1 - len(E) + len(F))
+
+
+@pytest.mark.parametrize("category,holes", [("table", 0), ("chair", 0), ("stool", 2), ("mug", 1)])
+def test_render_of_synth_object(category, holes):
+    from apap_mi.synth import family
+    from apap_mi.synth.raster import Window, render, silhouette
+
+    fam = family(category)
+    obj = fam.build(fam.sample(0), remesh=False)
+    img = render(obj, 256)  # side view, unlit part colours on white
+    sil = silhouette(obj.V, obj.F, Window(-0.6, -0.6, 1.2), 256)  # the render's default window
+    cfg = Mesh2DConfig(n_vertices=800, keep_holes=True)
+    mask, cue = foreground_mask(img, None, cfg)
+    assert cue == "white background" and iou(mask, sil) > 0.98
+    mesh = mesh_from_mask(img, mask, cfg)
+    assert iou(coverage(mesh, mask.shape), sil) > 0.95
+    assert face_components(mesh.F, len(mesh.V)).max() == 0
+    assert euler_characteristic(mesh.F) == 1 - holes  # a disc with `holes` holes
+    assert triangle_angles(mesh.V, mesh.F).min() >= 30.0 - 1e-6
+
+
+def test_holes_are_filled_by_default():
+    H, W = 120, 140
+    r, c = np.mgrid[0:H, 0:W] + 0.5
+    d = np.hypot(r - 60, c - 70)
+    ring = (d < 45) & (d > 20)
+    rgba = np.zeros((H, W, 4), np.uint8)
+    rgba[..., :3], rgba[..., 3] = 120, np.where(ring, 255, 0)
+    rgb, alpha = rgba[..., :3] / 255.0, rgba[..., 3] / 255.0
+    filled, _ = foreground_mask(rgb, alpha, Mesh2DConfig())
+    assert np.array_equal(filled, d < 45)
+    mesh = mesh_from_mask(rgb, filled, Mesh2DConfig(n_vertices=500))
+    assert euler_characteristic(mesh.F) == 1
+    cfg = Mesh2DConfig(n_vertices=500, keep_holes=True)
+    kept, _ = foreground_mask(rgb, alpha, cfg)
+    assert np.array_equal(kept, ring)
+    mesh = mesh_from_mask(rgb, kept, cfg)
+    assert euler_characteristic(mesh.F) == 0 and iou(coverage(mesh, (H, W)), ring) > 0.95
+
+
 def test_mask_cleaning_keeps_one_solid_object():
     H, W = 120, 160
     r, c = np.mgrid[0:H, 0:W]
@@ -187,6 +231,8 @@ def test_polygon_simplicity():
     folded = np.array([[0, 0], [2, 0], [1, 0], [3, 0], [3, 1], [0, 1.0]])  # an edge doubling back
     assert polygon_is_simple(square) and polygon_is_simple(collinear)
     assert not polygon_is_simple(bowtie) and not polygon_is_simple(folded)
+    hole = 0.25 + 0.5 * square
+    assert rings_are_simple([square, hole]) and not rings_are_simple([square, hole + 0.5])  # a hole poking out
 
 
 def test_suggested_edits(star_png):

@@ -34,6 +34,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--min-angle", type=float, default=m.min_angle, help=f"minimum triangle angle, degrees (default {m.min_angle:g})")
     p.add_argument("--white-threshold", type=float, default=m.white_threshold,
                    help=f"background = all channels above this, without alpha (default {m.white_threshold:g})")
+    p.add_argument("--keep-holes", action="store_true",
+                   help="keep holes of the mask as holes of the mesh (default: fill them, as APAP-Bench)")
     p.add_argument("--suggest-edits", type=int, default=0, metavar="K", help="write K benchmark-style edits (default 0)")
     p.add_argument("--magnitude", type=float, nargs=2, default=list(e.magnitude), metavar=("MIN", "MAX"),
                    help=f"handle displacement range, normalised units (default {e.magnitude[0]:g} {e.magnitude[1]:g})")
@@ -54,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     lo, hi = args.magnitude
     if not 0 < lo <= hi:
         raise SystemExit(f"--magnitude needs 0 < MIN <= MAX, got {lo:g} {hi:g}")
-    config = Mesh2DConfig(n_vertices=args.vertices, min_angle=args.min_angle, white_threshold=args.white_threshold)
+    config = Mesh2DConfig(n_vertices=args.vertices, min_angle=args.min_angle, white_threshold=args.white_threshold,
+                          keep_holes=args.keep_holes)
     mesh, mask = image_to_mesh(args.image, args.mask, config, object_name=args.object_name)
     # The file is written in normalised units, as APAP-Bench's meshes; edits are then in the same units.
     mesh = dataclasses.replace(mesh, normalization=Normalization.identity())
