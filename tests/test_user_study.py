@@ -113,6 +113,25 @@ def test_build_is_reproducible_and_seeded(study, tmp_path):
     assert other["study_id"] != key["study_id"] and other["forms"] != key["forms"]
 
 
+def test_items_from_a_pairs_file(tmp_path):
+    res = make_results(tmp_path / "results", n=2)
+    pairs = [{"id": f"e{i}", "source": f"results/edit_{i}/source.png", "ours": f"results/edit_{i}/apap.png",
+              "baseline": f"results/edit_{i}/arap.png", "markers": {"handle": [1, 2], "target": [3, 4]}} for i in range(2)]
+    (tmp_path / "pairs.json").write_text(json.dumps(pairs))
+    items = us.read_pairs(tmp_path / "pairs.json")
+    assert [it.id for it in items] == ["e0", "e1"] and items[1].ours == tmp_path / "results" / "edit_1" / "apap.png"
+    assert items[0].markers == {"handle": [[1.0, 2.0]], "target": [[3.0, 4.0]]}
+    assert [it.source for it in items] == [it.source for it in us.collect_items(res)]
+    pairs[1]["ours"] = "results/edit_1/missing.png"
+    (tmp_path / "pairs.json").write_text(json.dumps(pairs))
+    with pytest.raises(us.StudyError, match="entry 1: image not found"):
+        us.read_pairs(tmp_path / "pairs.json")
+    pairs[1] = dict(pairs[0], markers={"handle": [1, 2]})
+    (tmp_path / "pairs.json").write_text(json.dumps(pairs))
+    with pytest.raises(us.StudyError, match="one target per handle"):
+        us.read_pairs(tmp_path / "pairs.json")
+
+
 def test_vigilance_with_one_item(tmp_path):
     results = make_results(tmp_path / "results", n=1)
     items = us.collect_items(results)
