@@ -14,7 +14,8 @@ image itself is the texture. Here:
 
 The mesh lies in z = 0 with x to the right and y up (the picture reads upright from +z), UVs are pixel
 coordinates over the image size (OBJ convention: v = 0 at the bottom row), and it is normalised to the
-unit cube like every mesh; ``mesh.normalization.to_input`` maps it back to pixel coordinates (x, H - row).
+unit cube like every mesh; ``mesh.normalization.to_input`` maps it back to pixel coordinates
+(x = column + 0.5, y = H - row - 0.5).
 
 Edit suggestion follows supplementary B ("Handle and Anchor Assignment"): handles on the boundary,
 dragged outward, and the anchor at the vertex nearest the centre of mass.
@@ -231,10 +232,11 @@ def outline_rings(mask: np.ndarray, h: float, sigma: float, min_hole_area: float
     field = np.pad(mask.astype(np.float64), 2)  # the outline closes even where the object touches the border
     if sigma > 0:
         field = gaussian(field, sigma=sigma)
+    # (row, col) of the padded array -> (x, y) of the pixel frame
     contours = [c[:, ::-1] - 2.0 + 0.5 for c in find_contours(field, 0.5) if len(c) > 3 and np.allclose(c[0], c[-1])]
     if not contours:
         raise MeshError("no closed outline found around the foreground mask")
-    areas = np.array([abs(_signed_area(c)) for c in contours])  # (row, col) padded -> (x, y) pixel frame above
+    areas = np.array([abs(_signed_area(c)) for c in contours])
     order = np.argsort(-areas)
     chosen = [contours[order[0]]] + [contours[k] for k in order[1:] if areas[k] >= min_hole_area]
     step = h
