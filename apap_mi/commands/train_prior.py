@@ -36,6 +36,8 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue DIR/checkpoint.pt (same flags required)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: on a shared 2-core "
+                   "machine two threads were 10x slower per step than one, from oversubscription)")
 
     g = p.add_argument_group("training")
     g.add_argument("--steps", type=int, default=t.steps, help=f"optimiser steps (default {t.steps})")
@@ -59,8 +61,8 @@ def add_parser(sub) -> None:
 
     g = p.add_argument_group("data (rendered once, cached in DIR)")
     g.add_argument("--categories", type=_names, default=None, help="comma-separated families (default: all)")
-    g.add_argument("--train-per-category", type=int, default=300, help="training samples per family (default 300)")
-    g.add_argument("--heldout-per-category", type=int, default=12, help="held-out samples per family (default 12)")
+    g.add_argument("--train-per-category", type=int, default=120, help="training samples per family (default 120)")
+    g.add_argument("--heldout-per-category", type=int, default=8, help="held-out samples per family (default 8)")
     g.add_argument("--kinds", type=_names, default=("2d", "3d"), help="2d (side view), 3d (four views), or both")
     g.add_argument("--render-resolution", type=int, default=None, help="render size before the antialiased "
                    "downsampling (default 2 x image size, as the optimiser's preset)")
@@ -92,15 +94,17 @@ def _load_or_render(args, image_size: int):
         raise SystemExit(f"error: at most {len(TRAIN_SEEDS)} training and {len(REFERENCE_SEEDS)} held-out samples per family")
     resolution = args.render_resolution or 2 * image_size
     settings = {"categories": list(categories), "kinds": list(args.kinds), "image_size": image_size,
-                "render_resolution": resolution, "spp": args.spp,
+                "render_resolution": resolution, "spp": args.spp, "train_meshes": "parts_mesh", "heldout_meshes": "build",
                 "train_seeds": [TRAIN_SEEDS.start, TRAIN_SEEDS.start + args.train_per_category],
                 "heldout_seeds": [REFERENCE_SEEDS.start, REFERENCE_SEEDS.start + args.heldout_per_category]}
     meta = args.out / "data.json"
     if meta.is_file() and json.loads(meta.read_text()) != settings:
         raise SystemExit(f"error: {args.out} holds renders made with other data settings ({meta}); use a new --out")
-    render = synth_renderer(resolution, args.spp, tuple(args.kinds))
     sets = []
-    for name, start_stop in (("train", settings["train_seeds"]), ("heldout", settings["heldout_seeds"])):
+    # Training renders use the parts meshes (fast, same solid); held-out renders the exact builds the
+    # optimiser deforms, so the held-out loss also measures that small tessellation gap.
+    for name, start_stop, exact in (("train", settings["train_seeds"], False), ("heldout", settings["heldout_seeds"], True)):
+        render = synth_renderer(resolution, args.spp, tuple(args.kinds), exact=exact)
         path = args.out / f"data_{name}.npz"
         if path.is_file():
             sets.append(RenderSet.load(path))
@@ -121,6 +125,9 @@ def run(args: argparse.Namespace) -> int:
     from apap_mi.prior.tiny import TinyPriorConfig, TinySDSConfig, ddim_sample
     from apap_mi.prior.train_tiny import TrainConfig, image_grid, train
 
+    if args.threads < 1:
+        raise SystemExit("error: --threads must be >= 1")
+    torch.set_num_threads(args.threads)
     train_set, heldout = _load_or_render(args, args.image_size)
     model_cfg = TinyPriorConfig(
         categories=train_set.categories, image_size=args.image_size, block_out_channels=args.channels,

@@ -116,27 +116,59 @@ RenderFn = Callable[[str, int], list[tuple[str, int, torch.Tensor, torch.Tensor]
 """render(category, seed) -> [(kind, view, rgb (H,W,3), mask (H,W)), ...]."""
 
 
-def synth_renderer(resolution: int, spp: int, kinds: tuple[str, ...] = ("2d", "3d")) -> RenderFn:
+def parts_mesh(family, params):
+    """The parts of build(θ) as one mesh of separate closed pieces, part colours, in build(θ)'s frame.
+
+    Shows the same solid as ``family.build(params)`` from every view (visible surfaces of overlapping
+    closed parts are those of their union) without the isotropic remeshing, which costs most of a
+    build and changes only the tessellation (plus a bevel of about one remeshing edge length on
+    sharp corners). 2-5x faster, so training data can cover more shapes.
+    """
+    from apap_mi.synth import unit_frame
+
+    parts = family.parts(params)
+    Vs, Fs, labels, offset = [], [], [], 0
+    for i, part in enumerate(parts):
+        m = part.solid.to_mesh()
+        V = np.asarray(m.vert_properties, dtype=np.float64)[:, :3]
+        Vs.append(V)
+        Fs.append(np.asarray(m.tri_verts, dtype=np.int64) + offset)
+        labels.append(np.full(len(V), i))
+        offset += len(V)
+    V = np.concatenate(Vs)
+    return family.mesh_from_raw(V, np.concatenate(Fs), np.concatenate(labels), parts, unit_frame(V))
+
+
+def synth_renderer(resolution: int, spp: int, kinds: tuple[str, ...] = ("2d", "3d"), exact: bool = True) -> RenderFn:
     """Renders of one APAP-Synth sample as the optimiser sees it: unlit, forward only.
 
-    '2d': the planar 2D version of the sample from the '2d' rig (one view); '3d': the 3D mesh from
-    the four canonical views of the '3d' rig.
+    '2d': the planar 2D version (:func:`apap_mi.synth.planar_from_mesh`) from the '2d' rig (one
+    view); '3d': the 3D mesh from the four canonical views of the '3d' rig. ``exact`` renders
+    ``family.build(θ)`` itself (what the optimiser deforms); otherwise :func:`parts_mesh`, and the
+    2D mesh with 800 outline/interior vertices and a 256 px texture (enough for renders of
+    ``resolution`` <= 256; the outline is resampled either way).
     """
     from apap_mi import synth
     from apap_mi.render import Renderer
 
+    for k in kinds:
+        if k not in ("2d", "3d"):
+            raise ValueError(f"kinds must be '2d' and/or '3d', got {k!r}")
+    planar_cfg = synth.PlanarConfig() if exact else synth.PlanarConfig(n_vertices=800, texture_resolution=256)
+
     def render(category: str, seed: int):
         family = synth.family(category)
         params = family.sample(seed)
+        mesh3d = family.build(params) if exact else parts_mesh(family, params)
         out = []
         for kind in kinds:
-            mesh = family.build(params) if kind == "3d" else family.build_2d(params)
+            mesh = mesh3d if kind == "3d" else synth.planar_from_mesh(mesh3d, None, planar_cfg).mesh
             renderer = Renderer(mesh, views=kind, resolution=resolution, spp=spp, look="unlit")
             V = torch.as_tensor(mesh.V, dtype=torch.float32)
             with torch.no_grad():
                 for view in range(renderer.num_views):
-                    rgb, mask = renderer(V.detach(), view=view, seed=seed, need_mask=True)
-                    out.append((kind, view, rgb.detach(), mask.detach()))
+                    rgb, mask = renderer(V, view=view, seed=seed, need_mask=True)
+                    out.append((kind, view, rgb, mask))
         return out
 
     return render
@@ -149,15 +181,29 @@ def generate_renders(
     image_size: int,
     progress: bool = True,
 ) -> RenderSet:
-    """Render every (category, seed) with ``render`` and downsample to ``image_size``."""
+    """Render every (category, seed) with ``render`` and downsample to ``image_size``.
+
+    A seed whose shape cannot be built (:class:`apap_mi.synth.BuildError`, or a side view that
+    cannot be triangulated) is skipped and named on stderr, so one bad sample does not lose a
+    long rendering run.
+    """
+    import sys
+
     from tqdm import tqdm
+
+    from apap_mi.synth import BuildError
 
     categories = tuple(categories)
     seeds = list(seeds)
     images, masks, labels, seed_col, views, kinds = [], [], [], [], [], []
     jobs = [(c, s) for c in range(len(categories)) for s in seeds]
     for c, s in tqdm(jobs, desc="rendering", disable=not progress, dynamic_ncols=True):
-        for kind, view, rgb, mask in render(categories[c], s):
+        try:
+            views_of_sample = render(categories[c], s)
+        except (BuildError, ValueError) as exc:
+            print(f"[apap-mi] skipped {categories[c]} seed {s}: {exc}", file=sys.stderr)
+            continue
+        for kind, view, rgb, mask in views_of_sample:
             im, m = downsample(rgb, mask, image_size)
             images.append(im), masks.append(m), labels.append(c), seed_col.append(s)
             views.append(view), kinds.append(kind)
