@@ -175,18 +175,31 @@ def handle_error(V: np.ndarray, handle_ids: np.ndarray, T_h: np.ndarray) -> floa
     return float(np.linalg.norm(np.asarray(V)[handle_ids] - T_h, axis=1).mean())
 
 
-def poisson_init(mesh: Mesh, edit: Edit, anchor_weight: float) -> np.ndarray:
-    """J of the Poisson solve with J_0 and the handles as hard constraints (Table 1, 'Poisson init.').
+def poisson_init(mesh: Mesh, edit: Edit, G=None, M=None) -> np.ndarray:
+    """J of the Poisson solve with the handles as hard constraints (Table 1, 'Poisson init.').
 
-    The handles join the anchors of Eqn. 4 with their targets; the solution's Jacobians are returned
-    as (F, 3, 3).
+    argmin_V ||L V - G^T M J_0||^2 subject to V = T at the handles and the anchors, by eliminating
+    the constrained rows; returns the Jacobians (F, 3, 3) of that V, which the anchored system of
+    Eqn. 4 reproduces exactly (so the handles are met at the start of the SecondStage).
     """
-    ids = np.concatenate([edit.anchor_ids, edit.handle_ids])
+    from scipy.sparse.linalg import splu
+
+    from apap_mi.geometry.operators import grad, laplacian, mass
+
+    G = grad(mesh.V, mesh.F) if G is None else G
+    M = mass(mesh.V, mesh.F) if M is None else M
+    L = laplacian(G, M)
+    b = np.concatenate([edit.anchor_ids, edit.handle_ids])
     T = np.concatenate([edit.anchor_targets, edit.handle_targets])
-    system = PoissonSystem(mesh.V, mesh.F, ids, anchor_weight=anchor_weight, planar=mesh.is_planar)
-    order = np.argsort(ids)  # PoissonSystem keeps its anchors sorted
-    V = system.solve(system.J0, torch.as_tensor(T[order])).numpy()
-    return jacobians(system.G, V)
+    free = np.setdiff1d(np.arange(len(mesh.V)), b)
+    r = G.T @ (M @ (G @ mesh.V))  # G^T M J_0 with J_0 = G V_0
+    L_f, L_b = L[:, free], L[:, b]
+    V = mesh.V.copy()
+    V[b] = T
+    V[free] = splu((L_f.T @ L_f).tocsc()).solve(L_f.T @ (r - L_b @ T))
+    if mesh.is_planar:
+        V[:, 2] = 0.0
+    return jacobians(G, V)
 
 
 def arap_init(mesh: Mesh, edit: Edit, G) -> np.ndarray:
@@ -437,7 +450,7 @@ def deform(
         if config.init == "lh" or config.stages == "second":
             J_init = system.J0
         elif config.init == "poisson":
-            J_init = torch.as_tensor(poisson_init(mesh, edit_used, config.anchor_weight), dtype=torch.float64, device=device)
+            J_init = torch.as_tensor(poisson_init(mesh, edit_used, system.G, system.M), dtype=torch.float64, device=device)
         else:
             J_init = torch.as_tensor(arap_init(mesh, edit_used, system.G), dtype=torch.float64, device=device)
         first_stage = config.runs_first_stage and config.init == "lh"

@@ -52,3 +52,42 @@ def test_arap_meets_constraints():
         if m.is_planar:
             assert np.all(out.V[:, 2] == 0)
         assert np.isfinite(out.V).all()
+
+
+def test_poisson_init_meets_handles_at_start_of_second_stage():
+    import torch
+
+    from apap_mi.deform import poisson_init, prepare_edit
+    from apap_mi.geometry import PoissonSystem
+
+    for m, h, a in ((sphere_mesh(2), 3, 40), (grid_mesh(8, jitter=0.2), 80, 0)):
+        e = Edit([h], m.V[[h]] + [0.0, 0.15, 0.0], [a], m.V[[a]], region_radius=0.05)
+        cfg = DeformConfig(prior="none").resolved(m, e)
+        used = prepare_edit(m, e, cfg)
+        system = PoissonSystem(m.V, m.F, used.anchor_ids)
+        J = torch.as_tensor(poisson_init(m, used, system.G, system.M))
+        V = system.solve(J, torch.as_tensor(used.anchor_targets[np.argsort(used.anchor_ids)])).numpy()
+        np.testing.assert_allclose(V[used.handle_ids], used.handle_targets, atol=1e-8)
+        np.testing.assert_allclose(V[used.anchor_ids], used.anchor_targets, atol=1e-8)
+
+
+def test_first_stage_equals_a_plain_adam_loop_on_L_h():
+    """--stages first is exactly M Adam steps on L_h(V*(J)) from J_0 (reference loop written here)."""
+    import torch
+
+    from apap_mi.geometry import PoissonSystem
+
+    m = sphere_mesh(1)
+    e = Edit([3], m.V[[3]] + [0.0, 0.1, 0.0], [20], m.V[[20]], region_radius=0.0)
+    r = deform(m, e, DeformConfig(prior="none", stages="first", iters_first=25, region_anchors=False), progress=False)
+    system = PoissonSystem(m.V, m.F, [20])
+    J = system.J0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([J], lr=1e-3)
+    T_h = torch.as_tensor(e.handle_targets)
+    for _ in range(25):
+        V = system.solve(J)
+        loss = ((V[[3]] - T_h) ** 2).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert torch.allclose(r.J, J.detach(), atol=1e-12)
