@@ -11,7 +11,7 @@ from apap_mi.synth.family import EditSpec, Family, as_dict, param, ranges, shape
 from apap_mi.synth.furniture import BOOKSHELF, CHAIR, SOFA, STOOL, TABLE
 from apap_mi.synth.household import BOTTLE, FLOOR_LAMP, MUG, VASE
 from apap_mi.synth.primitives import BuildError, Part
-from apap_mi.synth.edits import REGION_RADIUS, SynthEdit, edit_names, make_edit, planar_edit
+from apap_mi.synth.edits import REGION_RADIUS, SynthEdit, edit_names, make_edit, make_edits, planar_edit
 from apap_mi.synth.planar import PlanarConfig, PlanarView, planar_from_mesh
 
 FAMILIES: tuple[Family, ...] = (TABLE, CHAIR, STOOL, FLOOR_LAMP, MUG, BOTTLE, BOOKSHELF, SOFA, VASE)
@@ -28,6 +28,6 @@ def family(name: str) -> Family:
 
 __all__ = [
     "BuildError", "CATEGORIES", "EditSpec", "FAMILIES", "Family", "Part", "PlanarConfig", "PlanarView",
-    "REGION_RADIUS", "SynthEdit", "as_dict", "edit_names", "family", "make_edit", "param", "planar_edit",
+    "REGION_RADIUS", "SynthEdit", "as_dict", "edit_names", "family", "make_edit", "make_edits", "param", "planar_edit",
     "planar_from_mesh", "ranges", "shape_fields", "unit_frame",
 ]

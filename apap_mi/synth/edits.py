@@ -67,14 +67,15 @@ class SynthEdit:
     def anchor_id(self) -> int:
         return int(self.anchor_ids[0])
 
+    def to_edit(self):
+        """The edit as the deformation code takes it (:class:`apap_mi.edit.Edit`)."""
+        from apap_mi.edit import Edit
+
+        return Edit(self.handle_ids, self.handle_targets, self.anchor_ids, self.anchor_positions, self.region_radius)
+
     def edit_json(self) -> dict:
-        """The edit in the foundation's JSON form, in the units of the written mesh (normalised)."""
-        return {
-            "handles": [{"position": self.source.V[i].tolist(), "target": t.tolist()}
-                        for i, t in zip(self.handle_ids, self.handle_targets)],
-            "anchors": [{"position": p.tolist()} for p in self.anchor_positions],
-            "region_radius": self.region_radius,
-        }
+        """The edit JSON (handles/anchors by position), in the source mesh file's units."""
+        return self.to_edit().to_json(self.source)
 
     def metadata(self) -> dict:
         return {
@@ -138,42 +139,67 @@ def make_edit(category: str, seed: int, edit_name: str, dim: str = "3d",
         dim: "3d", or "2d" for the side view as a planar mesh with the edit projected into it.
         planar: how the 2D mesh is made (2D only).
     """
+    return make_edits(category, seed, [edit_name], dim, planar)[0]
+
+
+def make_edits(category: str, seed: int, names: list[str] | None = None, dim: str = "3d",
+               planar: PlanarConfig = PlanarConfig()) -> list[SynthEdit]:
+    """:func:`make_edit` for several edits of one sample, building the source (and its side view) once.
+
+    ``names`` defaults to every edit of the sample that shows in ``dim`` (:func:`edit_names`).
+    """
     from apap_mi.synth import family
 
     _check_dim(dim)
     fam = family(category)
     params = fam.sample(seed)
-    edited, spec = fam.edit_spec(params, edit_name)
+    names = edit_names(fam, params, dim) if names is None else list(names)
+    specs = [fam.edit_spec(params, n) for n in names]  # fails early on an unknown name
     V, F, L, parts = fam.build_raw(params)
     frame = unit_frame(V)
     source = fam.mesh_from_raw(V, F, L, parts, frame)
-    shift = spec.anchor(params) - spec.anchor(edited)  # keep the semantic anchor in place
-    Vt, Ft, Lt, parts_t = fam.build_raw(edited)
-    target = fam.mesh_from_raw(Vt + shift, Ft, Lt, parts_t, frame)
     part_names = tuple(p.name for p in parts)
-
-    on_moving = np.isin(np.asarray(part_names)[L], spec.moving_parts)
-    h = _nearest(V, spec.handle(params), on_moving)
-    h_target = frame.to_unit(spec.handle(edited) + shift + (V[h] - spec.handle(params)))
-    a = _nearest(V, spec.anchor(params), np.arange(len(V)) != h)
-    edit = SynthEdit(
-        category=category, seed=seed, edit_name=edit_name, dim="3d", params=params, params_edited=edited,
-        source=source, target=target, handle_ids=np.array([h]), handle_targets=h_target[None],
-        anchor_ids=np.array([a]), anchor_positions=source.V[a][None], moving_parts=spec.moving_parts,
-        labels=L, part_names=part_names,
-    )
-    return edit if dim == "3d" else planar_edit(edit, planar)
+    view = planar_from_mesh(source, L, planar) if dim == "2d" else None
+    out = []
+    for name, (edited, spec) in zip(names, specs):
+        shift = spec.anchor(params) - spec.anchor(edited)  # keep the semantic anchor in place
+        Vt, Ft, Lt, parts_t = fam.build_raw(edited)
+        target = fam.mesh_from_raw(Vt + shift, Ft, Lt, parts_t, frame)
+        on_moving = np.isin(np.asarray(part_names)[L], spec.moving_parts)
+        h = _nearest(V, spec.handle(params), on_moving)
+        h_target = frame.to_unit(spec.handle(edited) + shift + (V[h] - spec.handle(params)))
+        a = _nearest(V, spec.anchor(params), np.arange(len(V)) != h)
+        edit = SynthEdit(
+            category=category, seed=seed, edit_name=name, dim="3d", params=params, params_edited=edited,
+            source=source, target=target, handle_ids=np.array([h]), handle_targets=h_target[None],
+            anchor_ids=np.array([a]), anchor_positions=source.V[a][None], moving_parts=spec.moving_parts,
+            labels=L, part_names=part_names,
+        )
+        out.append(edit if view is None else _planar_edit(edit, view, planar))
+    return out
 
 
 def planar_edit(edit: SynthEdit, config: PlanarConfig = PlanarConfig()) -> SynthEdit:
     """The side-view version of a 3D edit: 2D source and target meshes, the edit projected into the plane.
 
-    The 2D handle is the outline vertex nearest the projected 3D handle, its target the projected 3D
-    target plus the same small offset; the anchor is the 2D vertex nearest the projected 3D anchor.
+    The 2D handle is the outline vertex (on a moving part) nearest the projected 3D handle, its target
+    the projected 3D target plus the same small offset; the anchor is the 2D vertex nearest the
+    projected 3D anchor. The 2D target is the side view of the 3D target in the source view's frame.
     """
     if edit.dim != "3d":
         raise ValueError("planar_edit expects a 3D edit")
-    view = planar_from_mesh(edit.source, edit.labels, config)
+    return _planar_edit(edit, planar_from_mesh(edit.source, edit.labels, config), config)
+
+
+def _boundary_vertices(F: np.ndarray, n: int) -> np.ndarray:
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(E, axis=0, return_counts=True)
+    boundary = np.zeros(n, dtype=bool)
+    boundary[uniq[counts == 1].ravel()] = True
+    return boundary
+
+
+def _planar_edit(edit: SynthEdit, view, config: PlanarConfig) -> SynthEdit:
     target_view = planar_from_mesh(edit.target, None, config, frame=view.frame)
     V2 = view.mesh.V
     h3 = edit.source.V[edit.handle_id]
@@ -183,10 +209,7 @@ def planar_edit(edit: SynthEdit, config: PlanarConfig = PlanarConfig()) -> Synth
             f"edit '{edit.edit_name}' of {edit.category} seed {edit.seed} moves its handle only along the "
             "view direction: it is invisible in the side view (use edit_names(..., dim='2d'))"
         )
-    boundary = np.zeros(len(V2), dtype=bool)
-    E = np.sort(np.concatenate([view.mesh.F[:, [0, 1]], view.mesh.F[:, [1, 2]], view.mesh.F[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(E, axis=0, return_counts=True)
-    boundary[uniq[counts == 1].ravel()] = True
+    boundary = _boundary_vertices(view.mesh.F, len(V2))
     moving = boundary & np.isin(np.asarray(edit.part_names)[view.labels], edit.moving_parts)
     h = _nearest(V2, p_h, moving if moving.any() else boundary)
     target = p_t + (V2[h] - p_h)

@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from apap_mi.geometry.mesh import Mesh, Normalization
-from apap_mi.synth.primitives import Part, assemble
+from apap_mi.synth.primitives import Part, assemble, label_vertices, union_arrays
 
 
 def unit_frame(V: np.ndarray) -> Normalization:
@@ -117,21 +117,29 @@ class Family:
             if not lo - 1e-9 <= v <= hi + 1e-9:
                 raise ValueError(f"{self.name}: {name} = {v} lies outside its plausible range [{lo}, {hi}]")
 
-    def build_raw(self, params) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Part]]:
-        """V (V, 3) metres, F (F, 3), part label per vertex (V,), and the parts."""
+    def build_raw(self, params, remesh: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Part]]:
+        """V (V, 3) metres, F (F, 3), part label per vertex (V,), and the parts.
+
+        ``remesh=False`` skips the remeshing: the exact union, watertight but with the booleans'
+        slivers, built in milliseconds (enough for renders and surface samples, not for deformation).
+        """
         self.check(params)
         parts = self.parts(params)
+        if not remesh:
+            V, F = union_arrays(parts)
+            return V, F, label_vertices(V, parts), parts
         max_edge = self.max_edge(params) if self.max_edge is not None else np.inf
         V, F, labels = assemble(parts, n_vertices=self.n_vertices, max_edge=max_edge)
         return V, F, labels, parts
 
-    def build(self, params) -> Mesh:
+    def build(self, params, remesh: bool = True) -> Mesh:
         """build(θ): one connected watertight manifold mesh, normalised to the unit cube, part colours.
 
         The mesh's ``normalization`` is the identity: the unit cube is the frame of every file the
-        synthesiser writes (``unit_frame`` of the raw vertices converts from metres).
+        synthesiser writes (``unit_frame`` of the raw vertices converts from metres). ``remesh=False``:
+        see :meth:`build_raw`.
         """
-        V, F, labels, parts = self.build_raw(params)
+        V, F, labels, parts = self.build_raw(params, remesh)
         return self.mesh_from_raw(V, F, labels, parts, unit_frame(V))
 
     def mesh_from_raw(self, V, F, labels, parts, frame: Normalization) -> Mesh:

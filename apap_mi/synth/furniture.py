@@ -79,11 +79,11 @@ TABLE = Family(
     edit_specs=(
         EditSpec("height", "taller", "shorter", _table_corner, _table_left_foot, ("top",)),
         EditSpec("width", "wider", "narrower", _table_corner, _table_left_foot, ("top",)),
-        EditSpec("depth", "deeper", "shallower", _table_corner, _table_left_foot, ("top",)),
-        EditSpec(
+        EditSpec("depth", "deeper", "shallower", lambda p: _table_corner(p) * [1, 1, -1], _table_left_foot, ("top",)),
+        EditSpec(  # legs keep their outer faces (the inset) and grow inwards
             "leg_thickness", "thicker_legs", "thinner_legs",
-            lambda p: _p(_table_leg_x(p) + p.leg_thickness / 2, 0.3 * p.height, _table_leg_z(p)),
-            lambda p: _p(-_table_leg_x(p), 0.0, _table_leg_z(p)), ("leg",), factor=1.4,
+            lambda p: _p(_table_leg_x(p) - p.leg_thickness / 2, 0.3 * p.height, _table_leg_z(p)),
+            lambda p: _p(0.0, p.height - p.top_thickness, 0.0), ("leg",), factor=1.4,
         ),
     ),
 )
@@ -150,7 +150,8 @@ CHAIR = Family(
         EditSpec("back_height", "back_higher", "back_lower", _chair_back_top, _chair_front_foot, ("back_leg", "back")),
         EditSpec("seat_height", "seat_higher", "seat_lower", _chair_seat_front, _chair_front_foot, ("seat",), factor=1.2),
         EditSpec("seat_depth", "seat_deeper", "seat_shallower", _chair_seat_front, _chair_back_foot, ("seat",), factor=1.25),
-        EditSpec("seat_width", "seat_wider", "seat_narrower", _chair_seat_front, _chair_back_foot, ("seat",), factor=1.25),
+        EditSpec("seat_width", "seat_wider", "seat_narrower", lambda p: _chair_seat_front(p) * [1, 1, -1],
+                 _chair_back_foot, ("seat",), factor=1.25),
     ),
 )
 

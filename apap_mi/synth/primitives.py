@@ -101,7 +101,8 @@ def torus(center, major: float, minor: float, plane: str = "xy") -> m3.Manifold:
     """
     if not 0 < minor < major:
         raise ValueError(f"torus needs 0 < minor < major, got minor={minor}, major={major}")
-    t = np.linspace(0.0, 2 * np.pi, CIRCULAR_SEGMENTS, endpoint=False)
+    # The tube is thin: half the segments around it keep its error under 1% of its radius.
+    t = np.linspace(0.0, 2 * np.pi, CIRCULAR_SEGMENTS // 2, endpoint=False)
     circle = np.column_stack([major + minor * np.cos(t), minor * np.sin(t)])
     ring = m3.Manifold.revolve(m3.CrossSection([circle]), CIRCULAR_SEGMENTS)  # in the xy plane, axis z
     if plane == "xz":
@@ -165,7 +166,7 @@ def label_vertices(V: np.ndarray, parts: list[Part]) -> np.ndarray:
     return labels
 
 
-def assemble(parts: list[Part], n_vertices: int = 6000, max_edge: float = np.inf, iterations: int = 8):
+def assemble(parts: list[Part], n_vertices: int = 6000, max_edge: float = np.inf, iterations: int = 6):
     """Union the parts into ONE watertight manifold and remesh it isotropically.
 
     Args:
@@ -189,7 +190,7 @@ def assemble(parts: list[Part], n_vertices: int = 6000, max_edge: float = np.inf
     h = min(target_edge_length(surface_area(solid), n_vertices), max_edge)
     # Refining first gives the remesher a dense copy of the exact surface to project onto, and keeps
     # it from collapsing thin plates whose faces would otherwise hold a single long triangle.
-    V0, F0 = _arrays(solid.refine_to_length(h))
+    V0, F0 = _arrays(solid.refine_to_length(2.0 * h))
     V, F = gpytoolbox.remesh_botsch(V0, F0.astype(np.int32), i=iterations, h=h, project=True)
     V = np.ascontiguousarray(V, dtype=np.float64)
     F = np.ascontiguousarray(F, dtype=np.int64)
