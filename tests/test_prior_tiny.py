@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from apap_mi.prior.base import SDSConfig, guided_noise
 from apap_mi.prior.tiny import (
@@ -228,6 +229,49 @@ def test_train_prior_command_on_given_data(tmp_path):
     assert len((tmp_path / "run" / "log.jsonl").read_text().splitlines()) == 2
     prior = TinyPrior(tmp_path / "run" / "final", object_name="mug_01")
     assert prior.category == "mug"
+
+
+# -- instance adaptation ---------------------------------------------------------------------------
+def _fixed_loss(prior, images, masks, seed=11):
+    """Denoising loss over fixed (t, eps, background) draws: comparable before and after finetuning."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        losses = [prior.denoising_loss(images + (1 - masks) * torch.rand(len(images), 3, 1, 1, generator=g), g)
+                  for _ in range(16)]
+    return float(torch.stack(losses).mean())
+
+
+def test_finetune_lowers_the_denoising_loss_and_adapter_round_trips(tmp_path):
+    from apap_mi.prior.lora import LoRATrainConfig, lora_parameters
+
+    lora = LoRATrainConfig(rank=4, learning_rate=1e-2)
+    prior = TinyPrior.from_config(tiny_config(), seed=2, category="mug", lora=lora)
+    data = toy_renders(2)
+    images = torch.from_numpy(data.images[2:4]).permute(0, 3, 1, 2).float() / 255  # two "mug" renders
+    masks = torch.from_numpy(data.masks[2:4])[:, None].float() / 255
+    before = _fixed_loss(prior, images, masks)
+    losses = prior.finetune(images, masks, steps=40, generator=torch.Generator().manual_seed(0), progress=False)
+    after = _fixed_loss(prior, images, masks)
+    assert len(losses) == 40 and after < 0.95 * before, (before, after)
+    assert np.mean(losses[-10:]) < np.mean(losses[:10])
+    names = [n for n, _ in prior.unet.named_parameters()]
+    assert not any(p.requires_grad for p in prior.unet.parameters())  # frozen again for SDS
+    assert len(lora_parameters(prior.unet)) > 0 and any("attentions" in n and "lora_A" in n for n in names)
+
+    prior.save_adapter(tmp_path / "lora")
+    saved = load_file(str(tmp_path / "lora" / "pytorch_lora_weights.safetensors"))
+    assert saved and all(".lora_A." in k or ".lora_B." in k for k in saved)  # only LoRA tensors are saved
+    base = TinyPrior.from_config(tiny_config(), seed=2, lora=lora)
+    base.load_adapter(tmp_path / "lora")
+    assert base.category == "mug"  # from metadata.json
+    x, t, y = torch.randn(2, 3, 8, 8), torch.tensor([5, 700]), torch.tensor([1, 2])
+    with torch.no_grad():
+        torch.testing.assert_close(base.unet(x, t, class_labels=y).sample, prior.unet(x, t, class_labels=y).sample,
+                                   rtol=0, atol=0)
+        plain = TinyPrior.from_config(tiny_config(), seed=2).unet(x, t, class_labels=y).sample
+    assert not torch.allclose(plain, prior.unet(x, t, class_labels=y).sample)  # the adapter changed the model
+    with pytest.raises(ValueError, match="save_adapter"):
+        prior.save(tmp_path / "base")
 
 
 # -- the shipped weights ----------------------------------------------------------------------------

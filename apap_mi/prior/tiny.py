@@ -24,10 +24,11 @@ import torch.nn.functional as F_nn
 from diffusers import DDIMScheduler, DDPMScheduler, UNet2DModel
 from safetensors.torch import load_file, save_file
 
+from apap_mi.prior import lora as lora_lib
+from apap_mi.prior.lora import LoRAMetadata, LoRATrainConfig
 from apap_mi.prior.base import (
     Prior,
     SDSConfig,
-    composite,
     guided_noise,
     sample_timestep,
     sds_gradient,
@@ -195,29 +196,30 @@ def denoising_loss(
 class TinyPrior(Prior):
     """The embedded class-conditional DDPM as an SDS prior.
 
-    ``TinyPrior()`` loads the weights shipped with the package. ``category`` picks the class the SDS
+    ``TinyPrior()`` loads the weights shipped with the package; ``model`` is another directory in the
+    same layout (``train-prior``'s ``final/``), as ``--model`` is for the SD prior. ``category`` picks the class the SDS
     conditions on (one of ``config.categories``, else a ValueError); ``None`` uses the null class
     alone (no guidance). ``object_name`` is the lenient alternative for mesh metadata: it selects the
     category the name mentions (:func:`match_category`) and the null class when it names none.
     Call :meth:`set_category` to change it. Weights are frozen; instance adaptation adds LoRA layers
-    on the attention projections.
+    on the attention projections (``lora`` settings, the SD prior's defaults unless given).
     """
 
     name = "tiny"
 
     def __init__(
         self,
-        directory: str | Path | None = None,
+        model: str | Path | None = None,
         category: str | None = None,
         sds: SDSConfig | None = None,
         device: str | torch.device = "cpu",
         object_name: str | None = None,
+        lora: LoRATrainConfig | None = None,
     ) -> None:
-        directory = Path(directory) if directory is not None else default_weights_dir()
-        config, unet = load_tiny(directory)
+        config, unet = load_tiny(Path(model) if model is not None else default_weights_dir())
         if category is None and object_name is not None:
             category = match_category(object_name, config.categories)
-        self._setup(config, unet, category, sds, device)
+        self._setup(config, unet, category, sds, device, lora)
 
     @classmethod
     def from_config(
@@ -227,13 +229,14 @@ class TinyPrior(Prior):
         category: str | None = None,
         sds: SDSConfig | None = None,
         device: str | torch.device = "cpu",
+        lora: LoRATrainConfig | None = None,
     ) -> "TinyPrior":
         """An untrained prior with seeded random weights (for tests and as the start of training)."""
         self = cls.__new__(cls)
-        self._setup(config, build_unet(config, seed), category, sds, device)
+        self._setup(config, build_unet(config, seed), category, sds, device, lora)
         return self
 
-    def _setup(self, config, unet, category, sds, device) -> None:
+    def _setup(self, config, unet, category, sds, device, lora=None) -> None:
         self.config = config
         self.device = torch.device(device)
         self.unet = unet.to(self.device).eval()
@@ -241,6 +244,7 @@ class TinyPrior(Prior):
         self.scheduler = build_scheduler(config)
         self.alphas_cumprod = self.scheduler.alphas_cumprod.to(self.device, torch.float32)
         self.sds = sds if sds is not None else TinySDSConfig()
+        self.lora = lora if lora is not None else LoRATrainConfig()
         self.image_size = config.image_size
         self.category: str | None = None
         self.set_category(category)
@@ -310,8 +314,60 @@ class TinyPrior(Prior):
         s = self.sds.guidance_scale if guidance_scale is None else guidance_scale
         return ddim_sample(self.unet, self.config, labels, steps, s, generator)
 
+    # -- instance adaptation (Sec. 3.2) -----------------------------------------------------------------
+    def _predict_for_label(self, z_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        labels = torch.full((z_t.shape[0],), self._label, device=z_t.device, dtype=torch.long)
+        return self.unet(z_t, t, class_labels=labels).sample
+
+    def finetune(
+        self,
+        images: torch.Tensor,
+        masks: torch.Tensor,
+        steps: int,
+        generator: torch.Generator | None = None,
+        progress: bool = True,
+    ) -> list[float]:
+        """LoRA on the attention projections, trained with the denoising loss on the source renders.
+
+        images (N, 3, H, W) over black and masks (N, 1, H, W); each step composites random background
+        colours (shared code with the SD prior, :func:`apap_mi.prior.lora.finetune_lora`). The class
+        label is the current category, playing the part of SD's "a photo of sks {object}".
+        Returns the loss per step.
+        """
+        if not lora_lib.has_lora(self.unet):
+            lora_lib.inject_lora(self.unet, rank=self.lora.rank, target_modules=self.lora.target_modules,
+                                 alpha=self.lora.alpha)
+        self.unet.train()
+        try:
+            losses = lora_lib.finetune_lora(
+                self.unet, lambda x: to_model_space(x, self.image_size), self._predict_for_label,
+                images.to(self.device, torch.float32), masks.to(self.device, torch.float32), self.alphas_cumprod,
+                self.lora, steps, generator, progress,
+            )
+        finally:
+            self.unet.eval()
+        for p in self.unet.parameters():
+            p.requires_grad_(False)  # SDS never needs gradients of the weights
+        return losses
+
+    def save_adapter(self, directory: str | Path) -> None:
+        """The LoRA in the diffusers layout + metadata.json (object_name = the category it was trained for)."""
+        if not lora_lib.has_lora(self.unet):
+            raise ValueError("this TinyPrior has no LoRA adapter: call finetune() first")
+        lora_lib.save_lora(self.unet, directory, LoRAMetadata(prompt=None, special_token=None, object_name=self.category))
+
+    def load_adapter(self, directory: str | Path) -> None:
+        """Load a LoRA saved by :meth:`save_adapter`; selects the category it was trained for."""
+        meta = lora_lib.load_lora(self.unet, directory)
+        for p in self.unet.parameters():
+            p.requires_grad_(False)
+        if meta is not None and meta.object_name is not None:
+            self.set_category(match_category(meta.object_name, self.config.categories))
+
     def save(self, directory: str | Path, extra: dict | None = None) -> None:
         """Write the base weights + config (the layout ``TinyPrior(directory)`` loads)."""
+        if lora_lib.has_lora(self.unet):
+            raise ValueError("this prior carries a LoRA adapter: save it with save_adapter(); save() writes base weights")
         save_tiny(directory, self.config, self.unet, extra)
 
 

@@ -283,17 +283,18 @@ def lr_factor(step: int, cfg: TrainConfig) -> float:
 @torch.no_grad()
 def evaluate_loss(
     unet, alphas_cumprod: torch.Tensor, data: RenderSet, timesteps: Iterable[int], max_images: int,
-    seed: int = 1234, batch_size: int = 64,
+    seed: int = 1234, batch_size: int = 64, label: int | None = None,
 ) -> float:
     """Mean epsilon MSE over fixed (image, t, noise, background) tuples; comparable across runs.
 
-    Conditional on the true label. Uses the first ``max_images`` of a seeded permutation of ``data``.
+    Conditional on the true label, or on class ``label`` for every image (e.g. the null class).
+    Uses the first ``max_images`` of a seeded permutation of ``data``.
     """
     g = torch.Generator().manual_seed(seed)
     order = torch.randperm(len(data), generator=g)[:max_images].numpy()
     images = torch.from_numpy(data.images[order])
     masks = torch.from_numpy(data.masks[order])
-    labels = torch.from_numpy(data.labels[order])
+    labels = torch.from_numpy(data.labels[order]) if label is None else torch.full((len(order),), int(label))
     device = next(unet.parameters()).device
     was_training = unet.training
     unet.eval()
