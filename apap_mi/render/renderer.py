@@ -1,0 +1,462 @@
+"""The differentiable renderer R of Alg. 1: Mitsuba 3 scenes driven from torch through ``dr.wrap``.
+
+    rgb, mask = R(V)          V: (V, 3) torch vertex positions of the mesh
+
+Gradients reach ``V`` from the interior of the image (texture moving with the surface) and from its
+outline (visibility), so boundary vertices move when the prior wants the silhouette to change.
+Design facts that decided this file (measured with Mitsuba 3.9 / Dr.Jit 1.5):
+
+- Only the projective integrators (``prb_projective``, ``direct_projective``) differentiate
+  visibility; ``direct``/``prb`` give interior gradients only. ``sppi=0`` switches off indirect
+  (shadow) silhouettes, whose guiding structure re-JITs kernels every iteration and costs 40-50x.
+- ``prb_projective`` with ``max_depth=1`` computes exactly the unlit look (emission at the first
+  hit) and nothing else; ``direct_projective`` always samples lights at the hit (``max_depth`` is
+  fixed to 2), which an emissive mesh does not need. Measured forward+backward, 5k faces, spp 4,
+  256^2: 0.27 s vs 0.82 s (``experiments/bench_render.py`` has the full table), hence the default.
+- The film's reconstruction filter is a box: with ``sample_border=True`` (needed for meshes that
+  touch the frame) Gaussian and tent filters gave silhouette gradients 27% and 20% too large on a
+  translated square (box: within 0.3% of the analytic value). Anti-aliasing comes from the spp.
+- Texcoords live per face corner (``corner_uv_texture``), so vertices are never split along UV
+  seams: split vertices make every seam edge an open boundary that the integrator treats as outline.
+- Film alpha has no gradient w.r.t. vertices, so the coverage mask is a second scene (a twin mesh
+  emitting radiance 1) rendered inside the same wrapped call, from the same positions.
+- The background of the unlit look is a ``constant`` emitter whose radiance is set before each
+  render: no recompilation, and the silhouette gradient sees the true background colour.
+- Vertex normals are kept (smooth shading frames): with flat shading the projective integrators
+  returned wrong vertex gradients.
+
+``mi.set_variant`` is process-wide state owned by Mitsuba: the constructor sets ``variant`` and
+each call sets it again if another part of the program changed it in between.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+import apap_mi  # noqa: F401  (selects libLLVM before drjit is imported)
+from apap_mi.geometry.mesh import Mesh
+from apap_mi.render.cameras import FOV_X_DEG, Views, project, rig_views
+
+LOOKS = ("unlit", "shaded")
+PROJECTIVE_INTEGRATORS = ("prb_projective", "direct_projective")
+PLAIN_INTEGRATORS = ("direct", "prb")  # interior gradients only (no silhouettes): for comparisons
+DEFAULT_INTEGRATOR = "prb_projective"
+
+# Lighting of the 'shaded' look: a dim uniform environment and a key light from above and in front,
+# in linear radiance units (the image is sRGB-encoded afterwards).
+SHADED_ENV_RADIANCE = 0.45
+SHADED_KEY_IRRADIANCE = 1.6
+SHADED_KEY_DIRECTION = (-0.35, -1.0, -0.55)  # direction the light travels
+
+
+# ----------------------------------------------------------------------------------------------
+# Mesh preparation (numpy, no Mitsuba)
+
+
+def orient_faces(V: np.ndarray, F: np.ndarray, planar: bool) -> np.ndarray:
+    """(F, 3) faces whose front side faces the cameras, for one-sided emitters.
+
+    An area emitter only emits on the side its normal points to. A planar mesh (z = 0) is seen from
+    +z, so every face is turned to have n_z >= 0; a 3D mesh is turned inside out when its signed
+    volume is negative (outward orientation for a closed, consistently oriented mesh).
+    """
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    if planar:
+        flip = n[:, 2] < 0
+    else:
+        volume = np.einsum("ij,ij->", V[F[:, 0]], n) / 6.0
+        flip = np.full(len(F), volume < 0)
+    out = F.copy()
+    out[flip] = out[flip][:, [0, 2, 1]]
+    return out
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    c = np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
+    """sRGB transfer function (IEC 61966-2-1) in torch; the pow branch is clamped so that its
+    gradient stays finite where the linear branch is the one selected."""
+    x = x.clamp(0.0, 1.0)
+    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.4) - 0.055)
+
+
+@dataclass
+class _Geometry:
+    """The mesh as Mitsuba sees it: the mesh's own vertices (never split), faces turned to face the
+    cameras, and either per-corner texcoords or vertex colours."""
+
+    F: np.ndarray  # (F, 3) into the mesh's V
+    corner_uv: np.ndarray | None  # (F, 3, 2) texcoords of each face corner, Mitsuba's v (down)
+    colors: np.ndarray | None  # (V, 3) display values, used when there is no texture
+
+
+def mesh_geometry(mesh: Mesh) -> _Geometry:
+    F = orient_faces(mesh.V, mesh.F, mesh.is_planar)
+    if mesh.has_texture:
+        flip = np.any(F != mesh.F, axis=1)
+        FTC = mesh.FTC.copy()
+        FTC[flip] = FTC[flip][:, [0, 2, 1]]
+        corner_uv = mesh.TC[FTC].copy()
+        # OBJ's v grows upwards from the bottom row; Mitsuba's bitmap lookup has v = 0 at row 0 (top)
+        corner_uv[..., 1] = 1.0 - corner_uv[..., 1]
+        return _Geometry(F=F, corner_uv=corner_uv, colors=None)
+    return _Geometry(F=F, corner_uv=None, colors=mesh.vertex_colors())
+
+
+def corner_uv_texture(mi, bitmap):
+    """A Mitsuba texture that looks ``bitmap`` up at per-corner texcoords stored as face attributes.
+
+    Mitsuba meshes hold one texcoord per vertex, so the usual way in is to split vertices along UV
+    seams. The projective integrators then see every seam edge as an open boundary, i.e. a silhouette:
+    on a 5 x 5 grid with seams the silhouette gradient's spread grew 2.5x and came out 6% too large
+    (Mitsuba issue 1648 reports the same). Instead the mesh keeps its vertices and carries
+    ``face_uva = (u0, v0, u1)``, ``face_uvb = (v1, u2, v2)``; without vertex texcoords Mitsuba sets
+    ``si.uv`` to the barycentric coordinates (b1, b2), which are differentiable w.r.t. the vertices, so
+
+        uv = b0 uv_0 + b1 uv_1 + b2 uv_2.
+
+    The class derives from the current variant's ``mi.Texture``, hence it is defined here.
+    ``is_spatially_varying`` is False so that area emitters do not try to importance-sample it in a
+    UV parameterisation the mesh does not have; evaluation is still per point.
+    """
+
+    class CornerUVTexture(mi.Texture):
+        def __init__(self, props):
+            mi.Texture.__init__(self, props)
+            self.bitmap = bitmap
+
+        def eval(self, si, active=True):
+            a = si.shape.eval_attribute_3("face_uva", si, active)
+            b = si.shape.eval_attribute_3("face_uvb", si, active)
+            b1, b2 = si.uv.x, si.uv.y
+            b0 = 1.0 - b1 - b2
+            si_tex = mi.SurfaceInteraction3f(si)
+            si_tex.uv = mi.Point2f(b0 * a.x + b1 * a.z + b2 * b.y, b0 * a.y + b1 * b.x + b2 * b.z)
+            return self.bitmap.eval(si_tex, active)
+
+        def eval_3(self, si, active=True):
+            return self.eval(si, active)
+
+        def mean(self):
+            return self.bitmap.mean()
+
+        def is_spatially_varying(self):
+            return False
+
+        def traverse(self, callback):
+            pass  # the texture is fixed: nothing to optimise or update
+
+        def to_string(self):
+            return "CornerUVTexture[]"
+
+    return CornerUVTexture(mi.Properties())
+
+
+# ----------------------------------------------------------------------------------------------
+# The renderer
+
+
+@dataclass
+class _CallState:
+    """What one differentiable call set in the scenes, so the backward pass can restore it."""
+
+    view: int
+    seed: int
+    background: tuple[float, float, float]
+    render_mask: bool
+    positions: object = None  # the AD-attached mi.Float of that call
+
+
+class Renderer:
+    """Differentiable renders of one mesh from a fixed set of cameras.
+
+    Args:
+        mesh: the source mesh; its faces, UVs/texture or vertex colours are fixed, positions are
+            given at each call.
+        views: camera positions [(x, y, z), ...] or a rig name: '2d' (one camera at (0, 0, 1)) or
+            '3d' (front, right, left, back at radius 1.5). All look at the origin, +y up, with a
+            horizontal field of view of 53.14 degrees.
+        resolution: image side in pixels (square images). The paper renders 512^2 for Stable
+            Diffusion; on a CPU a smaller prior can work at 64-256 px at a fraction of the cost
+            (the cost grows with the pixel count, see ``experiments/bench_render.py``).
+        spp: samples per pixel; anti-aliasing comes from these samples and the film's Gaussian
+            reconstruction filter. 4 is enough for SDS, whose noise dominates.
+        look: 'unlit' (the paper's: each pixel shows the texture or vertex colour, no shading) or
+            'shaded' (diffuse BSDF with the texture as albedo, a uniform environment and a key
+            light, sRGB-encoded).
+        variant: Mitsuba variant; 'llvm_ad_rgb' for torch tensors on the CPU, 'cuda_ad_rgb' for
+            tensors on a CUDA device. Set process-wide (``mi.set_variant``).
+        integrator: 'prb_projective' (default, measured fastest with correct silhouettes),
+            'direct_projective' (same gradients, slower for this scene), or 'direct'/'prb'
+            (no silhouette gradients; for comparisons only).
+    """
+
+    def __init__(self, mesh: Mesh, views: Views, resolution: int = 512, spp: int = 4, look: str = "unlit",
+                 variant: str = "llvm_ad_rgb", integrator: str = DEFAULT_INTEGRATOR):
+        if look not in LOOKS:
+            raise ValueError(f"look must be one of {LOOKS}, got '{look}'")
+        if integrator not in PROJECTIVE_INTEGRATORS + PLAIN_INTEGRATORS:
+            raise ValueError(
+                f"integrator must be one of {PROJECTIVE_INTEGRATORS + PLAIN_INTEGRATORS}, got '{integrator}' "
+                "(the reparameterised integrators were removed in Mitsuba 3.5)")
+        if int(resolution) < 1 or int(spp) < 1:
+            raise ValueError(f"resolution and spp must be positive, got {resolution} and {spp}")
+        if not variant.endswith("_ad_rgb"):
+            raise ValueError(f"variant must be an AD RGB variant ('llvm_ad_rgb' or 'cuda_ad_rgb'), got '{variant}'")
+        import drjit as dr
+        import mitsuba as mi
+
+        if variant not in mi.variants():
+            raise ValueError(f"Mitsuba variant '{variant}' is not available here; available: {mi.variants()}")
+        mi.set_variant(variant)
+        self._mi, self._dr = mi, dr
+
+        self.mesh = mesh
+        self.views = rig_views(views)
+        self.resolution = int(resolution)
+        self.spp = int(spp)
+        self.look = look
+        self.variant = variant
+        self.integrator = integrator
+        self.fov_x_deg = FOV_X_DEG
+        self._geometry = mesh_geometry(mesh)
+
+        self._scene = self._build_scene(mask=False)
+        self._params = mi.traverse(self._scene)
+        self._mask_scene = self._build_scene(mask=True)
+        self._mask_params = mi.traverse(self._mask_scene)
+        self._state: _CallState | None = None  # state the scenes are in now
+        self._pending: _CallState | None = None  # handed to the wrapped function
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def num_views(self) -> int:
+        return len(self.views)
+
+    @property
+    def device(self) -> torch.device:
+        """The torch device this variant exchanges tensors with."""
+        return torch.device("cuda") if self.variant.startswith("cuda") else torch.device("cpu")
+
+    def project(self, points: np.ndarray, view: int = 0) -> np.ndarray:
+        """(N, 2) pixel coordinates (x right, y down) of world points (N, 3) in ``view``."""
+        return project(points, self.views[self._check_view(view)], self.resolution, self.resolution, self.fov_x_deg)
+
+    # ------------------------------------------------------------------------------------------
+    def __call__(self, V: torch.Tensor, view: int = 0, seed: int = 0,
+                 background: torch.Tensor | tuple | None = None,
+                 need_mask: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Render ``view`` of the mesh with positions ``V``.
+
+        Args:
+            V: (V, 3) float32/float64 positions of the mesh's own vertices, on the device that
+                matches the variant.
+            view: index into ``views``.
+            seed: Monte Carlo seed; use a new one every iteration. The same seed gives the same image.
+            background: RGB colour (3,) shown where the mesh is not (black when None), in display
+                values like the image. It is a constant: no gradient flows to it.
+            need_mask: also return the coverage mask (costs a second render).
+        Returns:
+            rgb: (H, W, 3) float32 over ``background``; mask: (H, W) float32 coverage in [0, 1], or
+            None without ``need_mask``. Both are differentiable w.r.t. ``V``, silhouettes included.
+        """
+        mi = self._mi
+        view = self._check_view(view)
+        V = self._check_vertices(V)
+        bg = self._check_background(background)
+        if mi.variant() != self.variant:
+            mi.set_variant(self.variant)
+
+        shaded = self.look == "shaded"
+        # The shaded look renders over black and composites in torch, which needs the mask.
+        render_mask = need_mask or (shaded and any(c != 0.0 for c in bg))
+        scene_bg = (0.0, 0.0, 0.0) if shaded else bg
+        Vs = V.to(torch.float32)
+
+        if torch.is_grad_enabled() and V.requires_grad:
+            state = _CallState(view=view, seed=int(seed), background=scene_bg, render_mask=render_mask)
+            # Only tensors cross dr.wrap (it tries to differentiate every other argument too).
+            self._pending = state
+            # Wrapped per call rather than stored: a stored bound method would make a reference cycle
+            # that keeps the scenes (and their Dr.Jit instances) alive until a garbage collection.
+            out = self._dr.wrap(source="torch", target="drjit")(self._render_drjit)(Vs)
+            rgb, mask = out if render_mask else (out, None)
+            # mi.render's backward pass re-renders with whatever the scenes hold at that time; a call
+            # made between this forward and its backward (another view, a picture) changed that.
+            # The hooks run just before this call's backward node and put its state back.
+            for t in (rgb, mask):
+                if t is not None and t.requires_grad:
+                    t.register_hook(self._restore_hook(state))
+        else:
+            rgb, mask = self._render_primal(Vs.detach(), view, int(seed), scene_bg, render_mask)
+
+        if shaded:
+            if mask is not None and any(c != 0.0 for c in bg):
+                bg_lin = torch.as_tensor(srgb_to_linear(bg), dtype=rgb.dtype, device=rgb.device)
+                rgb = rgb + (1.0 - mask)[..., None] * bg_lin
+            rgb = linear_to_srgb(rgb)
+        return rgb, (mask if need_mask else None)
+
+    # ------------------------------------------------------------------------------------------
+    # Dr.Jit side
+
+    def _set_state(self, positions, background, render_mask: bool) -> None:
+        mi = self._mi
+        self._params["mesh.vertex_positions"] = positions
+        if self.look == "unlit":
+            self._params["bg.radiance.value"] = mi.Color3f(*background)
+        self._params.update()
+        if render_mask:  # else leave it: updating rebuilds its acceleration structure
+            self._mask_params["mesh.vertex_positions"] = positions
+            self._mask_params.update()
+
+    def _render_drjit(self, Vs):
+        """Inside dr.wrap: ``Vs`` is an AD-attached (S, 3) mi.TensorXf; the rest is in ``_pending``."""
+        mi, dr = self._mi, self._dr
+        state, self._pending = self._pending, None
+        view, seed = state.view, state.seed
+        state.positions = dr.ravel(Vs)
+        self._set_state(state.positions, state.background, state.render_mask)
+        self._state = state
+        rgb = mi.render(self._scene, self._params, sensor=view, spp=self.spp, seed=seed)
+        if not state.render_mask:
+            return rgb
+        # Same seed: the mask's samples are the image's, so compositing does not add noise at edges.
+        mask = mi.render(self._mask_scene, self._mask_params, sensor=view, spp=self.spp, seed=seed)
+        return rgb, mask[:, :, 0]
+
+    def _render_primal(self, Vs: torch.Tensor, view: int, seed: int, background, render_mask: bool):
+        mi = self._mi
+        positions = mi.Float(Vs.reshape(-1))
+        self._set_state(positions, background, render_mask)
+        self._state = None
+        rgb = mi.render(self._scene, sensor=view, spp=self.spp, seed=seed).torch()
+        mask = None
+        if render_mask:
+            mask = mi.render(self._mask_scene, sensor=view, spp=self.spp, seed=seed).torch()[..., 0]
+        return rgb.to(torch.float32), mask if mask is None else mask.to(torch.float32)
+
+    def _restore_hook(self, state: _CallState):
+        def hook(grad):
+            if self._state is not state:
+                self._set_state(state.positions, state.background, state.render_mask)
+                self._state = state
+            return grad
+
+        return hook
+
+    # ------------------------------------------------------------------------------------------
+    # Scene construction
+
+    def _build_scene(self, mask: bool):
+        mi = self._mi
+        shape = self._mesh_shape(mask)
+        scene: dict = {"type": "scene", "mesh": shape, "integrator": self._integrator_dict(mask)}
+        if not mask and self.look == "unlit":
+            scene["bg"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
+        if not mask and self.look == "shaded":
+            scene["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": SHADED_ENV_RADIANCE}}
+            scene["key"] = {"type": "directional", "direction": list(SHADED_KEY_DIRECTION),
+                            "irradiance": {"type": "rgb", "value": SHADED_KEY_IRRADIANCE}}
+        for i, origin in enumerate(self.views):
+            scene[f"view{i}"] = {
+                "type": "perspective",
+                "fov": self.fov_x_deg,
+                "fov_axis": "x",
+                "near_clip": 0.01,
+                "to_world": mi.ScalarTransform4f().look_at(origin=list(origin), target=[0, 0, 0], up=[0, 1, 0]),
+                "film": {
+                    "type": "hdrfilm", "width": self.resolution, "height": self.resolution,
+                    "pixel_format": "rgb", "rfilter": {"type": "box"},  # see the module docstring
+                    # projective integrators need it for shapes entering or leaving the frame
+                    "sample_border": True,
+                },
+                "sampler": {"type": "independent", "sample_count": self.spp},
+            }
+        return mi.load_dict(scene)
+
+    def _integrator_dict(self, mask: bool) -> dict:
+        unlit = mask or self.look == "unlit"
+        d: dict = {"type": self.integrator}
+        if self.integrator in PROJECTIVE_INTEGRATORS:
+            d["sppi"] = 0  # no indirect (shadow) silhouettes: see the module docstring
+        if self.integrator in ("prb_projective", "prb"):
+            d["max_depth"] = 1 if unlit else 2  # emission only / direct lighting
+        if self.look == "shaded" and not mask:
+            d["hide_emitters"] = True  # the environment stays out of the picture: composited in torch
+        return d
+
+    def _mesh_shape(self, mask: bool):
+        mi = self._mi
+        g = self._geometry
+        props = mi.Properties()
+        unlit = mask or self.look == "unlit"
+        if mask:
+            albedo = {"type": "rgb", "value": [1.0, 1.0, 1.0]}
+        elif g.corner_uv is not None:
+            bitmap = mi.load_dict({
+                "type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(self.mesh.texture, dtype=np.float32)),
+                # unlit: the texture's values are the image; shaded: they are sRGB albedo
+                "raw": unlit, "filter_type": "bilinear", "wrap_mode": "clamp"})
+            albedo = corner_uv_texture(mi, bitmap)
+        else:
+            albedo = {"type": "mesh_attribute", "name": "vertex_color"}
+        if unlit:
+            props["emitter"] = mi.load_dict({"type": "area", "radiance": albedo})
+            # No reflection of the background emitter; with max_depth=1 this BSDF is never sampled.
+            props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}})
+        else:
+            props["bsdf"] = mi.load_dict({"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": albedo}})
+        shape = mi.Mesh("mesh", len(self.mesh.V), len(g.F), props, has_vertex_normals=True)
+        if not mask and g.corner_uv is not None:
+            uv = g.corner_uv.reshape(-1, 6).astype(np.float32)
+            shape.add_attribute("face_uva", 3, mi.Float(np.ascontiguousarray(uv[:, :3]).reshape(-1)))
+            shape.add_attribute("face_uvb", 3, mi.Float(np.ascontiguousarray(uv[:, 3:]).reshape(-1)))
+        elif not mask:
+            colors = g.colors if unlit else srgb_to_linear(g.colors)
+            shape.add_attribute("vertex_color", 3, mi.Float(np.asarray(colors, dtype=np.float32).reshape(-1)))
+        p = mi.traverse(shape)
+        p["vertex_positions"] = mi.Float(self.mesh.V.astype(np.float32).reshape(-1))
+        p["faces"] = mi.UInt32(g.F.astype(np.uint32).reshape(-1))
+        p.update()
+        return shape
+
+    # ------------------------------------------------------------------------------------------
+    # Input checks
+
+    def _check_view(self, view: int) -> int:
+        view = int(view)
+        if not 0 <= view < self.num_views:
+            raise IndexError(f"view {view} out of range: this renderer has {self.num_views} views")
+        return view
+
+    def _check_vertices(self, V: torch.Tensor) -> torch.Tensor:
+        if not isinstance(V, torch.Tensor):
+            raise TypeError(f"V must be a torch.Tensor (V, 3), got {type(V).__name__}")
+        n = len(self.mesh.V)
+        if V.shape != (n, 3):
+            raise ValueError(f"V must have shape ({n}, 3) (the mesh's own vertices), got {tuple(V.shape)}")
+        if not V.dtype.is_floating_point:
+            raise TypeError(f"V must be float32 or float64, got {V.dtype}")
+        if V.device.type != self.device.type:
+            raise ValueError(
+                f"V is on {V.device} but variant '{self.variant}' exchanges tensors with {self.device.type}; "
+                f"use variant={'cuda_ad_rgb' if V.device.type == 'cuda' else 'llvm_ad_rgb'} or move V")
+        return V
+
+    def _check_background(self, background) -> tuple[float, float, float]:
+        if background is None:
+            return (0.0, 0.0, 0.0)
+        if isinstance(background, torch.Tensor):
+            background = background.detach().reshape(-1).tolist()
+        bg = tuple(float(c) for c in background)
+        if len(bg) != 3 or not all(math.isfinite(c) for c in bg):
+            raise ValueError(f"background must be 3 finite RGB values, got {background}")
+        return bg
