@@ -146,8 +146,11 @@ def main() -> int:
         print(f"| {r['config']} | {r['image_size']}² | {r['unet_params_M']:.1f} | {fmt('sds_step')} | "
               f"{fmt('vae_encode_fb')} | {fmt('unet_cfg_fwd')} | {fmt('lora_step')} |")
     print("(each cell: the repetitions in order; the first includes warm-up)")
+    # one entry per configuration, so runs with different settings (threads) can share the file
+    runs = json.loads(args.out.read_text())["runs"] if args.out.is_file() else {}
+    runs.update({r["config"]: {"environment": env, "result": r} for r in rows})
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"environment": env, "results": rows}, indent=2))
+    args.out.write_text(json.dumps({"runs": runs}, indent=2))
     print(f"[bench_prior] wrote {args.out}")
     return 0
 

@@ -379,7 +379,8 @@ def load_lora(model: torch.nn.Module, directory: str | Path, prefix: str = "unet
 
     state, header = read_lora(directory, prefix)
     modules = sorted({k.rsplit(".lora_", 1)[0] for k in state})
-    missing_modules = [m for m in modules if m not in dict(model.named_modules())]
+    names = {name for name, _ in model.named_modules()}
+    missing_modules = [m for m in modules if m not in names]
     if missing_modules:
         raise ValueError(
             f"{directory}: LoRA for modules that {type(model).__name__} does not have, e.g. {missing_modules[:3]}; "
@@ -396,7 +397,7 @@ def load_lora(model: torch.nn.Module, directory: str | Path, prefix: str = "unet
         config = _config_from_state(state, header)
         model.requires_grad_(False)
         inject_adapter_in_model(config, model, adapter_name=adapter_name)
-    reference = {k: p for k, p in lora_state_dict(model, adapter_name).items()}
+    reference = lora_state_dict(model, adapter_name)
     for k, v in state.items():
         if v.shape != reference[k].shape:
             raise ValueError(f"{directory}: {k} has shape {tuple(v.shape)}, the model expects {tuple(reference[k].shape)}")
