@@ -74,8 +74,8 @@ class DeformConfig:
     """LoRA steps; None -> 60 for 2D, 200 for 3D (the paper's)."""
     resolution: int | None = None
     """Render resolution; None -> the prior's preset: 512 for 'sd' (the paper's), twice the embedded
-    prior's working size for 'tiny' (64 px model -> 128 px renders, averaged down), 256 for 'none'
-    (pictures only)."""
+    prior's working size for 'tiny' (a 48 px model gets 96 px renders, resized down with
+    antialiasing: a CPU preset, as the model works at low resolution), 256 for 'none' (pictures only)."""
     spp: int = 4
     """Samples per pixel of the differentiable renders (anti-aliasing)."""
     seed: int = 0
@@ -117,7 +117,7 @@ class DeformConfig:
         elif self.prior == "sd":
             resolution = 512
         elif self.prior == "tiny":
-            resolution = 128
+            resolution = None  # twice the loaded model's image_size, set once the prior is loaded
         else:
             resolution = 256
         return dataclasses.replace(
@@ -427,6 +427,14 @@ def deform(
     h_ids = torch.as_tensor(edit_used.handle_ids, device=device)
     T_h = torch.as_tensor(edit_used.handle_targets, dtype=torch.float64, device=device)
 
+    # -- prior (its working size sets the render preset) and renderer ---------------------------
+    if config.runs_second_stage and prior is None:
+        from apap_mi.prior.factory import load_prior
+
+        prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
+    if config.resolution is None:
+        size = getattr(prior, "image_size", None) if prior is not None else None
+        config = dataclasses.replace(config, resolution=2 * size if size else 256)
     renderer = None
     if out is not None or config.runs_second_stage:
         from apap_mi.render import Renderer
@@ -434,11 +442,6 @@ def deform(
         renderer = Renderer(mesh, views=config.dim, resolution=config.resolution, spp=config.spp,
                             look="unlit", variant=config.variant)
 
-    # -- prior and its instance adaptation ---------------------------------------------------
-    if config.runs_second_stage and prior is None:
-        from apap_mi.prior.factory import load_prior
-
-        prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
     lora_info = None
     if config.runs_second_stage and config.lora:
         lora_info = _instance_adaptation(prior, renderer, mesh, config, out, progress)

@@ -1,0 +1,187 @@
+"""Alg. 1 end to end in reduced configurations: every prior, outputs, stage logic, resume, failures."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from apap_mi.cli import main as cli
+from apap_mi.deform import DeformConfig, DeformError, deform
+from apap_mi.edit import Edit, EditError, write_edit_json
+from apap_mi.geometry import save_obj
+from conftest import grid_mesh, sphere_mesh
+
+EXPECTED = ("deformed.obj", "deformed.mtl", "deformed_texture.png", "report.json", "summary.png", "optim.gif", "loss.png", "state.pt")
+
+
+def _tiny_prior(category="object"):
+    from apap_mi.prior.tiny import TinyPrior, TinyPriorConfig
+
+    cfg = TinyPriorConfig(categories=(category,), image_size=16, block_out_channels=(8, 16), norm_num_groups=4,
+                          attention_head_dim=8)
+    return TinyPrior.from_config(cfg, seed=0, category=category)
+
+
+@pytest.fixture
+def inputs(tmp_path):
+    m = grid_mesh(8, jitter=0.2)
+    save_obj(m, tmp_path / "mesh.obj")
+    h, a = 76, 4  # a top corner region and a bottom vertex
+    e = Edit([h], m.V[[h]] + [0.0, 0.12, 0.0], [a], m.V[[a]])
+    write_edit_json(e, m, tmp_path / "edit.json")
+    return m, e, tmp_path
+
+
+def _check_report(out, first, second, prior):
+    for name in EXPECTED:
+        assert (out / name).is_file(), name
+    r = json.loads((out / "report.json").read_text())
+    assert r["status"] == "complete" and r["prior"] == prior
+    assert r["iterations"] == {"first": first, "second": second}
+    assert r["mesh"]["vertices"] == 81 and r["mesh"]["faces"] == 128
+    assert r["handle_error_after"] < r["handle_error_before"]
+    assert set(r["seconds"]) == ({"stage1"} if first else set()) | ({"stage2"} if second else set())
+    for stage in r["seconds"].values():
+        assert stage["total"] >= sum(v for k, v in stage.items() if k != "total") * 0.999
+    return r
+
+
+def test_cli_prior_none(inputs):
+    m, e, d = inputs
+    out = d / "run"
+    before = {p.name: p.read_bytes() for p in d.iterdir() if p.is_file()}
+    assert cli(["deform", str(d / "mesh.obj"), "--edit", str(d / "edit.json"), "--prior", "none", "--iters-first", "40",
+                "--resolution", "32", "--spp", "1", "--frame-every", "10", "--out", str(out)]) == 0
+    r = _check_report(out, 40, 0, "none")
+    assert r["config"]["region_handles"] is True  # 2D: region handles (paper)
+    # written back in the input's units: reloading gives the input's frame
+    from apap_mi.geometry import load_mesh
+
+    back = load_mesh(out / "deformed.obj", normalise=False)
+    assert np.abs(back.V[e.anchor_ids] - m.normalization.to_input(m.V[e.anchor_ids])).max() < 1e-3
+    assert {p.name: p.read_bytes() for p in d.iterdir() if p.is_file()} == before  # inputs untouched
+
+
+def test_api_embedded_prior_with_lora_cache(inputs):
+    m, e, d = inputs
+    cfg = DeformConfig(iters_first=4, iters_second=4, lora_steps=2, resolution=32, spp=1, frame_every=2)
+    r = deform(m, e, cfg, out_dir=d / "tiny", prior=_tiny_prior(), progress=False)
+    rep = _check_report(d / "tiny", 4, 4, "tiny")
+    assert rep["lora"]["status"] == "trained" and (d / "tiny" / "lora").is_dir()
+    # second stage actually evaluated SDS (non-zero) and stayed finite
+    L_sds = np.asarray(r.history["L_sds"])[np.asarray(r.history["stage"]) == 2]
+    assert np.all(np.isfinite(L_sds)) and np.any(L_sds != 0)
+    deform(m, e, cfg, out_dir=d / "tiny", prior=_tiny_prior(), progress=False)
+    assert json.loads((d / "tiny" / "report.json").read_text())["lora"]["status"] == "loaded from cache"
+
+
+def test_cli_stable_diffusion_tiny_model(inputs, tmp_path_factory):
+    from tiny_sd import save_pipeline
+
+    m, e, d = inputs
+    model = save_pipeline(tmp_path_factory.mktemp("sd") / "tiny-sd")
+    out = d / "sd"
+    assert cli(["deform", str(d / "mesh.obj"), "--edit", str(d / "edit.json"), "--prior", "sd", "--model", str(model),
+                "--iters-first", "3", "--iters-second", "3", "--lora-steps", "2", "--resolution", "32", "--spp", "1",
+                "--frame-every", "2", "--object", "square", "--out", str(out)]) == 0
+    r = _check_report(out, 3, 3, "sd")
+    assert r["lora"]["status"] == "trained"
+    meta = json.loads((out / "lora" / "metadata.json").read_text())
+    assert meta["object_name"] == "square"
+
+
+def test_second_stage_gradient_reaches_J_and_L_h_stays_bounded():
+    m = grid_mesh(8, jitter=0.2)
+    e = Edit([76], m.V[[76]] + [0.0, 0.12, 0.0], [4], m.V[[4]])
+    prior = _tiny_prior()
+    from apap_mi.deform import _make_sds_term, _Timer, prepare_edit
+    from apap_mi.geometry import PoissonSystem
+    from apap_mi.render import Renderer
+
+    cfg = DeformConfig(resolution=32, spp=2).resolved(m, e)
+    used = prepare_edit(m, e, cfg)
+    system = PoissonSystem(m.V, m.F, used.anchor_ids)
+    term = _make_sds_term(Renderer(m, views="2d", resolution=32, spp=2), prior, cfg, "cpu")
+    J = system.J0.clone().requires_grad_(True)
+    L = term(system.solve(J), 0, torch.Generator().manual_seed(0), _Timer())
+    L.backward()
+    assert torch.isfinite(J.grad).all() and J.grad.abs().max() > 0
+    r = deform(m, e, DeformConfig(iters_first=30, iters_second=30, lora=False, resolution=32, spp=1), prior=prior,
+               progress=False)
+    h = np.asarray(r.history["L_h"])
+    assert h[30:].max() < 10 * h[0]
+
+
+def test_resume_reproduces_uninterrupted_run(inputs, monkeypatch):
+    m, e, d = inputs
+    cfg = DeformConfig(iters_first=6, iters_second=6, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0)
+    full = deform(m, e, cfg, out_dir=d / "full", prior=_tiny_prior(), progress=False)
+
+    import apap_mi.deform as D
+
+    calls = {"n": 0}
+    real = D.handle_loss
+
+    def interrupting(*args):
+        calls["n"] += 1
+        if calls["n"] == 10:  # stage 2, iteration 3
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(D, "handle_loss", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        deform(m, e, cfg, out_dir=d / "part", prior=_tiny_prior(), progress=False)
+    assert not (d / "part" / "report.json").exists()
+    state = torch.load(d / "part" / "state.pt", weights_only=False)
+    assert (state["stage"], state["iteration"]) == (2, 3)
+    monkeypatch.setattr(D, "handle_loss", real)
+    resumed = deform(m, e, cfg, out_dir=d / "part", resume=True, prior=_tiny_prior(), progress=False)
+    # Equal up to the summation order of Dr.Jit's multithreaded scatter-adds in the render backward
+    # (float32 atomics): far below any change an iteration makes.
+    assert torch.allclose(resumed.J, full.J, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(resumed.history["L_h"], full.history["L_h"], rtol=1e-7)
+    assert len(resumed.history["L_h"]) == 12
+
+
+def test_missing_weights_no_anchor_nan_target(inputs):
+    m, e, d = inputs
+    out = d / "bad"
+    from apap_mi.prior.sd import ModelNotFoundError
+
+    with pytest.raises(ModelNotFoundError, match="--model"):
+        cli(["deform", str(d / "mesh.obj"), "--edit", str(d / "edit.json"), "--prior", "sd", "--model", str(d / "nowhere"),
+             "--out", str(out)])
+    assert not (out / "report.json").exists()
+    (d / "noanchor.json").write_text(json.dumps({"handles": [{"position": [0, 0, 0], "target": [0, 1, 0]}], "anchors": []}))
+    with pytest.raises(EditError, match="no anchors"):
+        cli(["deform", str(d / "mesh.obj"), "--edit", str(d / "noanchor.json"), "--prior", "none", "--out", str(out)])
+    with pytest.raises(EditError, match="not finite"):
+        deform(m, Edit(e.handle_ids, [[0.0, np.nan, 0.0]], e.anchor_ids, e.anchor_targets), DeformConfig(prior="none"))
+    assert not (out / "report.json").exists()
+
+
+def test_non_finite_loss_stops_with_checkpoint(inputs):
+    m, e, d = inputs
+
+    class Exploding(type(_tiny_prior())):
+        def sds_loss(self, images, generator=None):
+            return images.sum() * float("nan")
+
+    prior = _tiny_prior()
+    prior.__class__ = Exploding
+    cfg = DeformConfig(iters_first=4, iters_second=4, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0)
+    with pytest.raises(DeformError, match="NaN/Inf.*last good checkpoint"):
+        deform(m, e, cfg, out_dir=d / "nan", prior=prior, progress=False)
+    assert (d / "nan" / "state.pt").is_file() and not (d / "nan" / "report.json").exists()
+    assert torch.isfinite(torch.load(d / "nan" / "state.pt", weights_only=False)["J"]).all()
+
+
+def test_3d_mesh_uses_four_views():
+    m = sphere_mesh(1)
+    e = Edit([0], m.V[[0]] + [0.0, 0.1, 0.0], [30], m.V[[30]])
+    r = deform(m, e, DeformConfig(iters_first=3, iters_second=3, lora=False, resolution=24, spp=1), prior=_tiny_prior(),
+               progress=False)
+    assert r.config.dim == "3d" and r.config.region_handles is False
