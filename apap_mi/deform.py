@@ -26,10 +26,8 @@ from apap_mi.edit import Edit
 from apap_mi.geometry.mesh import Mesh, drop_small_components
 from apap_mi.geometry.operators import jacobians
 from apap_mi.geometry.poisson import PoissonSystem
+from apap_mi.options import INITS, PRIORS, STAGES
 
-PRIORS = ("tiny", "sd", "none")
-INITS = ("lh", "arap", "poisson")
-STAGES = ("both", "first", "second")
 
 
 class DeformError(RuntimeError):

@@ -17,7 +17,7 @@ def add_parser(sub) -> None:
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    from apap_mi.deform import INITS, PRIORS, STAGES
+    from apap_mi.options import INITS, PRIORS, STAGES
 
     g = p.add_argument_group("optimisation (defaults: the paper's)")
     g.add_argument("--prior", choices=PRIORS, default="tiny", help="image prior (default: the embedded 'tiny')")

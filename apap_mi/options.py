@@ -1,0 +1,8 @@
+"""Names of the choices Alg. 1 offers (kept free of heavy imports so the command line starts fast)."""
+
+PRIORS = ("tiny", "sd", "none")
+"""Image priors: the embedded DDPM, Stable Diffusion 2.1-base + LoRA, or none (L_h only)."""
+INITS = ("lh", "arap", "poisson")
+"""FirstStage variants of Table 1: optimise L_h, the ARAP result, a Poisson solve with hard handles."""
+STAGES = ("both", "first", "second")
+"""Which stages of Alg. 1 run: both, FirstStage only (L_h only), SecondStage only."""
