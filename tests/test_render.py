@@ -121,8 +121,9 @@ def test_silhouette_gradients_match_finite_differences():
     ramp-weighted mask, and most of the image's, comes from the outline.
 
     Tolerance 5%: with these sample counts the measured standard errors are ~1% (AD, 2 seeds x 16 spp)
-    and ~0.5% (FD, 24 seeds); the failure modes are far larger (a Gaussian film filter with
-    sample_border gave +27%, a non-projective integrator misses the outline term entirely).
+    and ~0.5% (FD, 24 seeds), the measured errors 1.1% (image) and 1.6% (mask). The failure modes
+    are larger: a Gaussian film filter with sample_border gave +27%, vertices split along the UV seams
+    +6% on the image term, and a non-projective integrator misses the outline term entirely.
     """
     mesh = square()
     renderer = Renderer(mesh, "2d", resolution=RES, spp=SPP)
@@ -142,7 +143,10 @@ def test_silhouette_gradients_match_finite_differences():
 
 def test_texture_moving_inside_the_mesh_matches_finite_differences():
     """The 9 interior vertices of the grid move sideways, the outline stays: only the texture moves in
-    the image (continuous derivative). Measured errors are ~0.5%; tolerance 3%."""
+    the image (continuous derivative, through the barycentric coordinates of the per-corner UVs).
+
+    Tolerance 4%: the standard errors are ~0.9% (AD, 4 seeds) and ~0.7% (FD, 8 seeds); a texture
+    derivative that is missing or mirrored is off by 100% or more."""
     mesh = square()
     renderer = Renderer(mesh, "2d", resolution=RES, spp=SPP)
     lo, hi = mesh.V.min(axis=0), mesh.V.max(axis=0)
@@ -157,7 +161,7 @@ def test_texture_moving_inside_the_mesh_matches_finite_differences():
         return (rgb * W).sum()
 
     ad = []
-    for seed in (0, 1):
+    for seed in range(4):
         V = V0.clone().requires_grad_()
         loss(V, seed).backward()
         ad.append((V.grad[:, 0] * interior).sum().item())
@@ -166,7 +170,7 @@ def test_texture_moving_inside_the_mesh_matches_finite_differences():
     shift[:, 0] = h * interior
     with torch.no_grad():
         fd = [(loss(V0 + shift, s) - loss(V0 - shift, s)).item() / (2 * h) for s in range(100, 108)]
-    assert np.mean(ad) == pytest.approx(np.mean(fd), rel=0.03)
+    assert np.mean(ad) == pytest.approx(np.mean(fd), rel=0.04)
     assert abs(np.mean(fd)) > 10.0  # the pattern does move
 
 

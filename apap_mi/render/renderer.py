@@ -48,8 +48,8 @@ DEFAULT_INTEGRATOR = "prb_projective"
 
 # Lighting of the 'shaded' look: a dim uniform environment and a key light from above and in front,
 # in linear radiance units (the image is sRGB-encoded afterwards).
-SHADED_ENV_RADIANCE = 0.45
-SHADED_KEY_IRRADIANCE = 1.6
+SHADED_ENV_RADIANCE = 0.25
+SHADED_KEY_IRRADIANCE = 2.5
 SHADED_KEY_DIRECTION = (-0.35, -1.0, -0.55)  # direction the light travels
 
 
@@ -186,8 +186,9 @@ class Renderer:
         resolution: image side in pixels (square images). The paper renders 512^2 for Stable
             Diffusion; on a CPU a smaller prior can work at 64-256 px at a fraction of the cost
             (the cost grows with the pixel count, see ``experiments/bench_render.py``).
-        spp: samples per pixel; anti-aliasing comes from these samples and the film's Gaussian
-            reconstruction filter. 4 is enough for SDS, whose noise dominates.
+        spp: samples per pixel, box-filtered: the anti-aliasing (the official code supersamples
+            its rasteriser instead). 4 is enough for SDS, whose noise dominates; the
+            silhouette gradient's noise falls as 1/sqrt(spp).
         look: 'unlit' (the paper's: each pixel shows the texture or vertex colour, no shading) or
             'shaded' (diffuse BSDF with the texture as albedo, a uniform environment and a key
             light, sRGB-encoded).
@@ -227,6 +228,7 @@ class Renderer:
         self.integrator = integrator
         self.fov_x_deg = FOV_X_DEG
         self._geometry = mesh_geometry(mesh)
+        self._python_objects: list = []  # Python-defined Mitsuba objects the scenes refer to
 
         self._scene = self._build_scene(mask=False)
         self._params = mi.traverse(self._scene)
@@ -318,7 +320,7 @@ class Renderer:
             self._mask_params.update()
 
     def _render_drjit(self, Vs):
-        """Inside dr.wrap: ``Vs`` is an AD-attached (S, 3) mi.TensorXf; the rest is in ``_pending``."""
+        """Inside dr.wrap: ``Vs`` is an AD-attached (V, 3) mi.TensorXf; the rest is in ``_pending``."""
         mi, dr = self._mi, self._dr
         state, self._pending = self._pending, None
         view, seed = state.view, state.seed
@@ -406,6 +408,7 @@ class Renderer:
                 # unlit: the texture's values are the image; shaded: they are sRGB albedo
                 "raw": unlit, "filter_type": "bilinear", "wrap_mode": "clamp"})
             albedo = corner_uv_texture(mi, bitmap)
+            self._python_objects.append(albedo)
         else:
             albedo = {"type": "mesh_attribute", "name": "vertex_color"}
         if unlit:
