@@ -79,6 +79,38 @@ def sds_step_seconds(prior: TinyPrior, resolution: int, repeats: int = 10) -> fl
     return float(np.median(times[1:]))
 
 
+def sds_statistics(prior: TinyPrior, data: RenderSet, scales=(0.0, 1.0, 3.0, 10.0, 30.0, 100.0), draws: int = 8) -> dict:
+    """Per guidance scale s: mean |w(t)(eps_hat - eps)| before the clamp and the fraction of entries the
+    +-clip clamp cuts, over held-out renders (true class) and random t, eps: how s should be set."""
+    from apap_mi.prior.base import guided_noise, sample_timestep
+    from apap_mi.prior.tiny import add_noise
+
+    g = torch.Generator().manual_seed(5)
+    images = torch.from_numpy(data.images)
+    masks = torch.from_numpy(data.masks)
+    out = {}
+    for s in scales:
+        mags, clipped = [], []
+        g.manual_seed(5)
+        for _ in range(draws):
+            idx = torch.randint(0, len(data), (16,), generator=g)
+            x0 = composite_batch(images[idx], masks[idx], g, flip=False)
+            t = sample_timestep(prior.config.num_train_timesteps, prior.sds, g)
+            eps = torch.randn(x0.shape, generator=g)
+            ab = prior.alphas_cumprod[t]
+            x_t = add_noise(x0, eps, ab.expand(16))
+            labels = torch.from_numpy(data.labels[idx.numpy()])
+            with torch.no_grad():
+                tt = torch.full((32,), t)
+                e = prior.unet(torch.cat([x_t, x_t]), tt,
+                               class_labels=torch.cat([labels, torch.full_like(labels, prior.config.null_class)])).sample
+            raw = (1 - ab) * (guided_noise(e[:16], e[16:], s) - eps)
+            mags.append(raw.abs().mean().item())
+            clipped.append((raw.abs() > prior.sds.grad_clip).float().mean().item())
+        out[f"{s:g}"] = {"mean_abs_grad": float(np.mean(mags)), "clamped_fraction": float(np.mean(clipped))}
+    return out
+
+
 def draw_figures(prior: TinyPrior, data: RenderSet, out: Path, n_samples: int, real_per_row: int, steps: int) -> dict:
     from PIL import Image
 
@@ -182,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         "loss_untrained": {"all": evaluate_loss(untrained, ac, data, TIMESTEPS, len(data))},
         "sds_step_seconds": {f"{r}px": sds_step_seconds(prior, r) for r in (cfg.image_size, 2 * cfg.image_size)},
         "guidance_scale": prior.sds.guidance_scale,
+        "sds_by_guidance": sds_statistics(prior, data),
     }
     report["sampling_seconds"] = draw_figures(prior, data, args.out, args.samples, 6, args.steps)
     (args.out / "prior_report.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -220,6 +253,9 @@ def markdown(r: dict) -> str:
         "|---|---|",
     ]
     lines += [f"| {t} | {v:.4f} |" for t, v in r["loss_trained"]["per_timestep"].items()]
+    lines += ["", "SDS gradient w(t)(eps_hat - eps) on held-out renders by guidance scale s (clamp +-2):", "",
+              "| s | mean abs | clamped fraction |", "|---|---|---|"]
+    lines += [f"| {k} | {v['mean_abs_grad']:.3f} | {v['clamped_fraction']:.4f} |" for k, v in r["sds_by_guidance"].items()]
     lines += ["", "| category | images | true class | null class | wrong classes (mean) | wrong (min) |", "|---|---|---|---|---|---|"]
     for name, v in r["loss_trained"]["per_category"].items():
         lines.append(f"| {name} | {v['images']} | {v['true_class']:.4f} | {v['null_class']:.4f} | "

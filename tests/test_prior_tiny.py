@@ -87,6 +87,9 @@ def test_categories_and_null_class():
     assert match_category("dining_table_03", ("table", "mug")) == "table"
     assert match_category("Mugs", ("table", "mug")) == "mug"
     assert match_category("giraffe", ("table", "mug")) is None
+    assert match_category("Floor lamp", ("floor_lamp",)) == "floor_lamp" == match_category("floor_lamp_3", ("floor_lamp",))
+    assert match_category("lamp", ("floor_lamp",)) is None  # a part of a category name is not that category
+    assert match_category("dining tables", ("table",)) == "table" and match_category("tablet", ("table",)) is None
 
 
 def test_seed_ranges_are_disjoint():
@@ -285,3 +288,21 @@ def test_shipped_prior_loads_and_its_sds_gradient_reaches_the_image():
     images = torch.rand(1, 3, 2 * prior.image_size, 2 * prior.image_size, requires_grad=True)
     prior.sds_loss(images, generator=torch.Generator().manual_seed(0)).backward()
     assert torch.isfinite(images.grad).all() and images.grad.abs().sum() > 0
+
+
+@pytest.mark.slow
+def test_shipped_prior_denoises_heldout_renders_far_better_than_an_untrained_one():
+    """Reference-seed renders (exact builds, never trained on): the trained loss is well below chance."""
+    from apap_mi.prior.tiny import build_unet
+    from apap_mi.prior.train_tiny import generate_renders, synth_renderer
+
+    prior = TinyPrior()
+    cats = prior.config.categories[:2]
+    data = generate_renders(cats, [REFERENCE_SEEDS.start], synth_renderer(2 * prior.image_size, 4), prior.image_size,
+                            progress=False)
+    data = RenderSet(data.images, data.masks, np.array([prior.class_index(c) for c in np.array(cats)[data.labels]]),
+                     data.seeds, data.views, data.kinds, prior.config.categories)
+    ts = (100, 400, 700)
+    trained = evaluate_loss(prior.unet, prior.alphas_cumprod, data, ts, len(data))
+    untrained = evaluate_loss(build_unet(prior.config).eval(), prior.alphas_cumprod, data, ts, len(data))
+    assert trained < 0.3 * untrained, (trained, untrained)

@@ -407,15 +407,20 @@ def ddim_sample(
 def match_category(object_name: str | None, categories: tuple[str, ...]) -> str | None:
     """The category an object name refers to, or None.
 
-    Case-insensitive; matches the whole name ("Table") or one of its words ("dining_table",
-    "table 3", "tables"), so APAP-Synth object names and everyday names map to their class.
+    Case-insensitive, with any run of non-letters read as a space; matches the whole name or a run of
+    its words, singular or plural ("Floor lamp" and "floor_lamp_03" -> floor_lamp, "dining tables" ->
+    table), so APAP-Synth object names and everyday names map to their class.
     """
     if not object_name:
         return None
-    words = [w for w in re.split(r"[^a-z]+", object_name.lower()) if w]
+
+    def words(text: str) -> str:
+        return " " + " ".join(w for w in re.split(r"[^a-z]+", text.lower()) if w) + " "
+
+    name = words(object_name)
     for c in categories:
-        key = c.lower()
-        if object_name.strip().lower() == key or key in words or key + "s" in words:
+        key = words(c).strip()
+        if f" {key} " in name or f" {key}s " in name:
             return c
     return None
 
