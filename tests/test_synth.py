@@ -85,7 +85,9 @@ def test_family_builds_one_connected_watertight_manifold(name, seed):
     assert np.max(hi - lo) == pytest.approx(1.0) and np.allclose(0.5 * (lo + hi), 0.0, atol=1e-12)
     # well-shaped triangles and part colours
     assert _min_angles_deg(V, F).min() > 15.0
-    assert mesh.colors is not None and len(np.unique(mesh.colors, axis=0)) >= 1
+    # every part shows on the surface in its own colour, and no other colour appears
+    part_colors = {tuple(np.float32(c) for c in part.color) for part in fam.parts(fam.sample(seed))}
+    assert {tuple(c) for c in mesh.colors} == part_colors
     assert mesh.object_name == fam.object_name
 
 
@@ -176,6 +178,23 @@ def test_planar_edit_is_a_textured_2d_mesh_with_the_edit_projected():
     assert e.handle_targets[0, 2] == 0.0 and np.linalg.norm(e.handle_targets[0] - S.V[h]) > 0.01
     T_boundary = T.V[_boundary_vertices(T.F, len(T.V))]
     assert np.linalg.norm(T_boundary - e.handle_targets[0], axis=1).min() < 0.02
+
+
+@pytest.mark.parametrize("method", ["silhouette", "image"])
+def test_side_view_area_matches_the_table_front(method):
+    from apap_mi.geometry.mesh import double_areas
+    from apap_mi.synth import PlanarConfig, planar_from_mesh, unit_frame
+
+    fam = family("table")
+    p = fam.sample(6)
+    exact = fam.build(p, remesh=False)
+    view = planar_from_mesh(exact, config=PlanarConfig(method=method, n_vertices=1500))
+    # front view: the top (width x thickness) and two legs (front and back legs coincide)
+    metres2 = p.width * p.top_thickness + 2 * p.leg_thickness * (p.height - p.top_thickness)
+    scale = unit_frame(fam.build_raw(p, remesh=False)[0]).scale * view.frame.scale
+    area = 0.5 * double_areas(view.mesh.V, view.mesh.F).sum()
+    assert area == pytest.approx(metres2 * scale**2, rel=1e-6 if method == "silhouette" else 0.03)
+    assert view.mesh.is_planar and _min_angles_deg(view.mesh.V, view.mesh.F).min() > 20.0
 
 
 def test_synth_command_writes_the_apap_bench_layout(tmp_path):

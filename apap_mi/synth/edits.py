@@ -107,7 +107,7 @@ def edit_names(fam: Family, params, dim: str = "3d") -> list[str]:
     _check_dim(dim)
     names = []
     size = _size_estimate(fam, params)
-    for name, edited, spec in fam._edits(params):
+    for name, edited, spec in fam.edits_with_specs(params):
         d = _handle_displacement(spec, params, edited)
         moved = np.linalg.norm(d[:2] if dim == "2d" else d) / size
         if moved >= MIN_DISPLACEMENT:

@@ -149,9 +149,10 @@ class Family:
 
     def edits(self, params) -> list[tuple[str, object]]:
         """[(name, θ')] for each edit spec: the parameter scaled by ``factor`` up, or down if up leaves its range."""
-        return [(name, edited) for name, edited, _ in self._edits(params)]
+        return [(name, edited) for name, edited, _ in self.edits_with_specs(params)]
 
-    def _edits(self, params):
+    def edits_with_specs(self, params) -> list[tuple[str, object, EditSpec]]:
+        """[(name, θ', spec)]: :meth:`edits` with the spec that says where each edit acts."""
         out = []
         r = ranges(self.params_type)
         for spec in self.edit_specs:
@@ -166,8 +167,8 @@ class Family:
 
     def edit_spec(self, params, edit_name: str):
         """(θ', spec) of the edit called ``edit_name`` for θ."""
-        found = [(e, s) for n, e, s in self._edits(params) if n == edit_name]
+        found = [(e, s) for n, e, s in self.edits_with_specs(params) if n == edit_name]
         if not found:
-            names = [n for n, _, _ in self._edits(params)]
+            names = [n for n, _, _ in self.edits_with_specs(params)]
             raise KeyError(f"{self.name} has no edit '{edit_name}' for these parameters; available: {names}")
         return found[0]

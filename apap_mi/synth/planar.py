@@ -1,10 +1,12 @@
-"""2D versions of APAP-Synth objects: a side view triangulated into a textured planar mesh in z = 0.
+"""2D versions of APAP-Synth objects: a side view turned into a textured planar mesh in z = 0.
 
-The side view is the project's 2D rig: camera on +z looking along -z, +y up, orthographic. Its
-silhouette is the exact union of the projected front-facing triangles (shapely); the outline is
-resampled evenly and a quality constrained Delaunay triangulation (Shewchuk's Triangle, minimum angle
-30 degrees) fills it, holes (a mug's handle, a bookshelf's compartments) included. The texture is the
-view's flat part colours, so the 2D mesh looks like an unlit picture of the object.
+The side view is the project's 2D rig: camera on +z looking along -z, +y up, orthographic, unlit part
+colours. By default the view is rendered and meshed by the project's image-to-mesh pipeline
+(:mod:`apap_mi.mesh2d`, holes kept), exactly as a picture of a real object would be. The alternative
+"silhouette" method triangulates the exact outline, the union of the projected front-facing
+triangles (shapely), resampled evenly and filled by a quality constrained Delaunay triangulation
+(Shewchuk's Triangle, minimum angle 30 degrees), holes included; it keeps sharp corners but is slower.
+Either way the texture is the view's flat part colours.
 """
 
 from __future__ import annotations
@@ -24,12 +26,16 @@ MIN_ANGLE = 30.0
 class PlanarConfig:
     """How a side view becomes a 2D mesh."""
 
+    method: str = "image"
+    """"image": render the side view and run the image-to-mesh pipeline (:mod:`apap_mi.mesh2d`) on it,
+    as a photographed object would be (outline traced from pixels, holes kept); "silhouette":
+    triangulate the exact outline of the projected triangles (sharp corners, slower)."""
     n_vertices: int = 3000
     """Aimed-at vertex count; the outline spacing and the largest triangle area follow from it."""
     texture_resolution: int = 512
     """Side of the square texture image (pixels)."""
     min_hole_area: float = 1e-4
-    """Holes of the silhouette smaller than this (normalised units squared) are filled."""
+    """"silhouette" method: holes smaller than this (normalised units squared) are filled."""
 
 
 def silhouette_polygon(V: np.ndarray, F: np.ndarray):
@@ -156,15 +162,20 @@ def planar_from_mesh(mesh: Mesh, labels: np.ndarray | None = None, config: Plana
     ``frame`` defaults to the map that normalises the 2D mesh to its own unit square; give the source's
     frame to express a target shape in the source's units (never renormalise a target on its own).
     """
-    poly = silhouette_polygon(mesh.V, mesh.F)
-    V2, F = triangulate_polygon(poly, config.n_vertices, config.min_hole_area)
+    R = config.texture_resolution
+    if config.method == "silhouette":
+        poly = silhouette_polygon(mesh.V, mesh.F)
+        V2, F = triangulate_polygon(poly, config.n_vertices, config.min_hole_area)
+        window = Window.around(V2, margin=0.02)
+        texture, _, part = side_view_image(mesh, window, R, labels)
+    elif config.method == "image":
+        V2, F, window, texture, part = _via_image(mesh, labels, config)
+    else:
+        raise ValueError(f"PlanarConfig.method must be 'silhouette' or 'image', got {config.method!r}")
     V = np.column_stack([V2, np.zeros(len(V2))])
     if frame is None:
         lo, hi = V.min(axis=0), V.max(axis=0)
         frame = Normalization(center=0.5 * (lo + hi), scale=1.0 / float(np.max(hi - lo)))
-    R = config.texture_resolution
-    window = Window.around(V2, margin=0.02)
-    texture, _, part = side_view_image(mesh, window, R, labels)
     P = window.to_pixels(V2, R)
     ij = np.clip(np.floor(P).astype(np.int64), 0, R - 1)
     colors = texture[ij[:, 1], ij[:, 0]]
@@ -174,3 +185,18 @@ def planar_from_mesh(mesh: Mesh, labels: np.ndarray | None = None, config: Plana
     out = Mesh(V=Vn, F=F, TC=TC, FTC=F.copy(), texture=texture, colors=colors,
                name=f"{mesh.name}_2d", object_name=mesh.object_name)
     return PlanarView(mesh=out, frame=frame, labels=part[ij[:, 1], ij[:, 0]] if labels is not None else None)
+
+
+def _via_image(mesh: Mesh, labels, config: PlanarConfig):
+    """The side view rendered, then meshed by the image-to-mesh pipeline; vertices back in the 3D xy."""
+    from apap_mi.mesh2d import Mesh2DConfig, mesh_from_mask
+
+    R = config.texture_resolution
+    window = Window.around(mesh.V, margin=0.05)
+    texture, mask, part = side_view_image(mesh, window, R, labels)
+    picture = np.where(mask[..., None], texture, 1.0).astype(np.float32)
+    m2 = mesh_from_mask(picture, mask, Mesh2DConfig(n_vertices=config.n_vertices, keep_holes=True))
+    # the pipeline's frame: pixel x = column coordinate, pixel y = R - row coordinate (y up)
+    pix = m2.normalization.to_input(m2.V)[:, :2]
+    V2 = window.to_plane(np.column_stack([pix[:, 0], R - pix[:, 1]]), R)
+    return V2, m2.F, window, texture, part

@@ -129,11 +129,6 @@ def _arrays(solid: m3.Manifold) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
-def surface_area(solid: m3.Manifold) -> float:
-    V, F = _arrays(solid)
-    return 0.5 * float(np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
-
-
 def target_edge_length(area: float, n_vertices: int) -> float:
     """Edge length h of an equilateral mesh of ``area`` with about ``n_vertices`` vertices.
 
@@ -178,8 +173,6 @@ def assemble(parts: list[Part], n_vertices: int = 6000, max_edge: float = np.inf
     Returns:
         V (V, 3) float64 metres, F (F, 3) int64, labels (V,) int64 part index per vertex.
     """
-    import gpytoolbox
-
     solid = union([p.solid for p in parts])
     n_components = len(solid.decompose())
     if n_components != 1:
@@ -187,11 +180,56 @@ def assemble(parts: list[Part], n_vertices: int = 6000, max_edge: float = np.inf
             f"the parts {[p.name for p in parts]} form {n_components} separate solids, not one; "
             "the family's parameter ranges let parts drift apart"
         )
-    h = min(target_edge_length(surface_area(solid), n_vertices), max_edge)
+    h = min(target_edge_length(solid.surface_area(), n_vertices), max_edge)
     # Refining first gives the remesher a dense copy of the exact surface to project onto, and keeps
-    # it from collapsing thin plates whose faces would otherwise hold a single long triangle.
-    V0, F0 = _arrays(solid.refine_to_length(2.0 * h))
-    V, F = gpytoolbox.remesh_botsch(V0, F0.astype(np.int32), i=iterations, h=h, project=True)
-    V = np.ascontiguousarray(V, dtype=np.float64)
-    F = np.ascontiguousarray(F, dtype=np.int64)
-    return V, F, label_vertices(V, parts)
+    # it from collapsing thin plates whose faces would otherwise hold a single long triangle. The
+    # refined booleans hold zero-area needles that, for some refinement lengths, derail the remesher
+    # (edges tens of h long that it then keeps splitting): one iteration shows it, so each try is
+    # probed first and the refinement varied until the result passes.
+    problem = "not tried"
+    for factor in REFINE_FACTORS:
+        V0, F0 = _arrays(solid.refine_to_length(factor * h))
+        V, F = _remesh(V0, F0, h, 1)
+        E = np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2)
+        if not np.all(np.isfinite(E)) or E.max() > PROBE_MAX_EDGE * h:
+            problem = f"first iteration left an edge of {np.nanmax(E) / h:.1f} h"
+            continue
+        # the full run starts again from the refined union, so it projects onto the exact surface
+        V, F = _remesh(V0, F0, h, iterations)
+        problem = remesh_problem(V, F, h)
+        if problem is None:
+            return V, F, label_vertices(V, parts)
+    raise BuildError(f"remeshing the union of {[p.name for p in parts]} failed ({problem}) for every refinement tried")
+
+
+def _remesh(V: np.ndarray, F: np.ndarray, h: float, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    import gpytoolbox
+
+    V, F = gpytoolbox.remesh_botsch(V, F.astype(np.int32), i=iterations, h=h, project=True)
+    return np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64)
+
+
+PROBE_MAX_EDGE = 6.0
+"""After one remeshing iteration, an edge longer than this many h means the remesher went astray."""
+
+REFINE_FACTORS = (1.0, 2.0, 1.3, 0.8, 3.0)
+"""Refinement lengths (times the target edge length h) tried in turn before remeshing."""
+
+
+def remesh_problem(V: np.ndarray, F: np.ndarray, h: float, min_angle: float = 15.0) -> str | None:
+    """What is wrong with a remeshed closed surface, or None: closed 2-manifold, edges <= 3h, angles."""
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    key = E[:, 0] * len(V) + E[:, 1]
+    if len(np.unique(key)) != len(key) or not np.isin(E[:, 1] * len(V) + E[:, 0], key).all():
+        return "not a closed, consistently oriented 2-manifold"
+    L = np.linalg.norm(V[E[:, 1]] - V[E[:, 0]], axis=1)
+    if not np.all(np.isfinite(L)) or L.max() > 3.0 * h:
+        return f"longest edge {L.max() / h:.1f} h"
+    a, b, c = L.reshape(3, -1)  # per face: |v0 v1|, |v1 v2|, |v2 v0|
+    cos_a = np.clip((b**2 + c**2 - a**2) / np.maximum(2 * b * c, 1e-300), -1, 1)  # angle opposite a
+    cos_b = np.clip((a**2 + c**2 - b**2) / np.maximum(2 * a * c, 1e-300), -1, 1)
+    cos_c = np.clip((a**2 + b**2 - c**2) / np.maximum(2 * a * b, 1e-300), -1, 1)
+    smallest = np.degrees(np.arccos(np.max(np.stack([cos_a, cos_b, cos_c]), axis=0))).min()
+    if smallest < min_angle:
+        return f"smallest angle {smallest:.1f} degrees"
+    return None
