@@ -185,3 +185,30 @@ def test_3d_mesh_uses_four_views():
     r = deform(m, e, DeformConfig(iters_first=3, iters_second=3, lora=False, resolution=24, spp=1), prior=_tiny_prior(),
                progress=False)
     assert r.config.dim == "3d" and r.config.region_handles is False
+
+
+def test_cli_resume_from_folder_alone(inputs, monkeypatch):
+    m, e, d = inputs
+    out = d / "cli_resume"
+    import apap_mi.deform as D
+
+    real = D.handle_loss
+    calls = {"n": 0}
+
+    def interrupting(*args):
+        calls["n"] += 1
+        if calls["n"] == 7:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(D, "handle_loss", interrupting)
+    args = ["deform", str(d / "mesh.obj"), "--edit", str(d / "edit.json"), "--prior", "none", "--iters-first", "12",
+            "--resolution", "32", "--spp", "1", "--checkpoint-every", "4", "--out", str(out)]
+    assert cli(args) == 130
+    assert not (out / "report.json").exists() and (out / "command.json").is_file()
+    monkeypatch.setattr(D, "handle_loss", real)
+    assert cli(["deform", "--resume", str(out)]) == 0
+    r = json.loads((out / "report.json").read_text())
+    assert r["iterations"]["first"] == 12
+    with pytest.raises(SystemExit, match="MESH and --out"):
+        cli(["deform", "--edit", str(d / "edit.json")])

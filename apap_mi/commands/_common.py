@@ -6,13 +6,14 @@ import argparse
 from pathlib import Path
 
 
-def add_mesh_and_edit(p: argparse.ArgumentParser) -> None:
-    p.add_argument("mesh", type=Path, help="mesh file (OBJ/PLY/OFF/GLB)")
+def add_mesh_and_edit(p: argparse.ArgumentParser, optional: bool = False) -> None:
+    """MESH, the edit and --out; with ``optional`` they may be left out (e.g. for --resume)."""
+    p.add_argument("mesh", type=Path, nargs="?" if optional else None, help="mesh file (OBJ/PLY/OFF/GLB)")
     g = p.add_argument_group("edit (either --edit, or --handles with --anchors)")
     g.add_argument("--edit", type=Path, help="edit JSON: handles/anchors by position (mesh file units)")
     g.add_argument("--handles", type=Path, help="APAP-Bench handle file: 'index x y z' per line (target)")
     g.add_argument("--anchors", type=Path, help="APAP-Bench anchor file: 'index x y z' per line")
-    p.add_argument("--out", type=Path, required=True, help="output folder (created; inputs are never overwritten)")
+    p.add_argument("--out", type=Path, required=not optional, help="output folder (created; inputs are never overwritten)")
     p.add_argument("--object", dest="object_name", help="object name for prompts (default: metadata.json or file name)")
 
 

@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+from pathlib import Path
 
 from apap_mi.commands._common import add_mesh_and_edit, load_inputs
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("deform", help="deform a mesh As-Plausible-As-Possible", description=__doc__)
-    add_mesh_and_edit(p)
+    add_mesh_and_edit(p, optional=True)
     add_config_arguments(p)
-    p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out from state.pt")
+    p.add_argument("--resume", metavar="DIR", type=Path,
+                   help="continue the interrupted run in DIR from its state.pt (mesh, edit and settings are "
+                        "read from DIR/command.json)")
     p.set_defaults(func=run)
 
 
@@ -51,15 +55,49 @@ def config_from_args(args: argparse.Namespace):
     return DeformConfig(**given)
 
 
+COMMAND_FILE = "command.json"
+_INPUT_KEYS = ("mesh", "edit", "handles", "anchors", "object_name")
+
+
+def _remember_command(args: argparse.Namespace) -> None:
+    """Write the inputs and settings of this run to OUT/command.json, so `--resume OUT` needs nothing else."""
+    from apap_mi.outputs import atomic_write_json
+
+    record = {k: (str(Path(v).resolve()) if isinstance(v, Path) else v) for k, v in vars(args).items()
+              if k not in ("func", "resume", "out", "command")}
+    atomic_write_json(args.out / COMMAND_FILE, record)
+
+
+def _restore_command(args: argparse.Namespace) -> argparse.Namespace:
+    path = args.resume / COMMAND_FILE
+    if not path.is_file():
+        raise SystemExit(f"error: --resume {args.resume}: {path} not found (was the run started with `apap-mi deform`?)")
+    saved = json.loads(path.read_text())
+    for k, v in saved.items():
+        if k in _INPUT_KEYS and v is not None:
+            v = Path(v) if k != "object_name" else v
+        setattr(args, k, v)
+    args.out = args.resume
+    return args
+
+
 def run(args: argparse.Namespace) -> int:
     from apap_mi.deform import deform
 
+    resume = args.resume is not None
+    if resume:
+        args = _restore_command(args)
+    elif args.mesh is None or args.out is None:
+        raise SystemExit("error: give MESH and --out DIR (or --resume DIR to continue a run)")
     mesh, edit = load_inputs(args)
     config = config_from_args(args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        _remember_command(args)
     try:
-        result = deform(mesh, edit, config, out_dir=args.out, resume=args.resume)
+        result = deform(mesh, edit, config, out_dir=args.out, resume=resume)
     except KeyboardInterrupt:
-        print(f"\n[apap-mi] interrupted; continue with: apap-mi deform ... --out {args.out} --resume")
+        print(f"\n[apap-mi] interrupted; continue with: apap-mi deform --resume {args.out}")
         return 130
     print(
         f"[apap-mi] handle error {result.handle_error_before:.4f} -> {result.handle_error_after:.4f} "
