@@ -89,7 +89,7 @@ def time_iterations(renderer: Renderer, V0: torch.Tensor, iters: int, warmup: in
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--resolutions", type=int, nargs="+", default=[128, 256, 512])
-    parser.add_argument("--integrators", nargs="+", default=[DEFAULT_INTEGRATOR, "direct_projective", PLAIN])
+    parser.add_argument("--integrators", nargs="+", default=[DEFAULT_INTEGRATOR, "prb_projective", PLAIN])
     parser.add_argument("--spp", type=int, default=4)
     parser.add_argument("--iters", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=4, help="untimed iterations (one per view compiles)")

@@ -9,10 +9,11 @@ Design facts that decided this file (measured with Mitsuba 3.9 / Dr.Jit 1.5):
 - Only the projective integrators (``prb_projective``, ``direct_projective``) differentiate
   visibility; ``direct``/``prb`` give interior gradients only. ``sppi=0`` switches off indirect
   (shadow) silhouettes, whose guiding structure re-JITs kernels every iteration and costs 40-50x.
-- ``prb_projective`` with ``max_depth=1`` computes exactly the unlit look (emission at the first
-  hit) and nothing else; ``direct_projective`` always samples lights at the hit (``max_depth`` is
-  fixed to 2), which an emissive mesh does not need. Measured forward+backward, 5k faces, spp 4,
-  256^2: 0.27 s vs 0.82 s (``experiments/bench_render.py`` has the full table), hence the default.
+- The unlit image is the emission at the first hit. ``direct_projective`` with its ``max_depth``
+  set to 1 computes exactly that (its light and BSDF samples are masked off) in one AD pass;
+  ``prb_projective`` with ``max_depth=1`` gives identical gradients but replays the path for
+  radiative backpropagation: 0.50 vs 0.69 CPU seconds per 256^2 iteration (5k faces, spp 4), against
+  0.20 for the plain ``direct`` integrator (``experiments/bench_render.py``, results/bench_render.json).
 - The film's reconstruction filter is a box: with ``sample_border=True`` (needed for meshes that
   touch the frame) Gaussian and tent filters gave silhouette gradients 27% and 20% too large on a
   translated square (box: within 0.3% of the analytic value). Anti-aliasing comes from the spp.
@@ -44,7 +45,7 @@ from apap_mi.render.cameras import FOV_X_DEG, Views, project, rig_views
 LOOKS = ("unlit", "shaded")
 PROJECTIVE_INTEGRATORS = ("prb_projective", "direct_projective")
 PLAIN_INTEGRATORS = ("direct", "prb")  # interior gradients only (no silhouettes): for comparisons
-DEFAULT_INTEGRATOR = "prb_projective"
+DEFAULT_INTEGRATOR = "direct_projective"
 
 # Lighting of the 'shaded' look: a dim uniform environment and a key light from above and in front,
 # in linear radiance units (the image is sRGB-encoded afterwards).
@@ -194,9 +195,9 @@ class Renderer:
             light, sRGB-encoded).
         variant: Mitsuba variant; 'llvm_ad_rgb' for torch tensors on the CPU, 'cuda_ad_rgb' for
             tensors on a CUDA device. Set process-wide (``mi.set_variant``).
-        integrator: 'prb_projective' (default, measured fastest with correct silhouettes),
-            'direct_projective' (same gradients, slower for this scene), or 'direct'/'prb'
-            (no silhouette gradients; for comparisons only).
+        integrator: 'direct_projective' (default: the fastest with silhouette gradients, measured),
+            'prb_projective' (the same gradients, slower here), or 'direct'/'prb' (no silhouette
+            gradients; for comparisons only).
     """
 
     def __init__(self, mesh: Mesh, views: Views, resolution: int = 512, spp: int = 4, look: str = "unlit",
@@ -382,7 +383,13 @@ class Renderer:
                 },
                 "sampler": {"type": "independent", "sample_count": self.spp},
             }
-        return mi.load_dict(scene)
+        scene = mi.load_dict(scene)
+        if self.integrator == "direct_projective" and (mask or self.look == "unlit"):
+            # direct_projective fixes max_depth to 2 in its constructor; at 1 its emitter and BSDF
+            # samples are masked off and what is left is the emission at the first hit, i.e. the
+            # unlit image, with the same silhouette and interior terms (see the module docstring).
+            scene.integrator().max_depth = 1
+        return scene
 
     def _integrator_dict(self, mask: bool) -> dict:
         unlit = mask or self.look == "unlit"
