@@ -92,6 +92,11 @@ class DeformConfig:
     """Keep a frame for optim.gif every this many iterations (0: no animation)."""
     drop_floating: bool = False
     """Drop connected components that hold no anchor instead of stopping with an error."""
+    deterministic: bool = False
+    """Run Dr.Jit on one thread so the render gradients (float atomics) always sum in the same order:
+    runs are then bitwise reproducible and --resume continues to exactly the uninterrupted result.
+    Off by default: with several threads results agree only to ~1e-7 per gradient, which Adam can
+    amplify on near-zero components, and one thread renders about half as fast on two cores."""
 
     def resolved(self, mesh: Mesh, edit: Edit) -> "DeformConfig":
         """A copy with every None replaced by its documented default for this mesh and edit."""
@@ -387,6 +392,26 @@ def prepare_edit(mesh: Mesh, edit: Edit, config: DeformConfig) -> Edit:
     return edit.with_regions(mesh.V, handles=bool(config.region_handles), anchors=config.region_anchors)
 
 
+class _DrJitThreads:
+    """Temporarily set Dr.Jit's worker-thread count (a process-wide setting), restoring it on exit."""
+
+    def __init__(self, count: int | None):
+        self.count = count
+
+    def __enter__(self):
+        if self.count is not None:
+            import drjit as dr
+
+            self.previous = dr.thread_count()
+            dr.set_thread_count(self.count)
+
+    def __exit__(self, *exc):
+        if self.count is not None:
+            import drjit as dr
+
+            dr.set_thread_count(self.previous)
+
+
 def deform(
     mesh: Mesh,
     edit: Edit,
@@ -399,11 +424,18 @@ def deform(
     """Deform ``mesh`` by ``edit`` with Alg. 1; writes the outputs into ``out_dir`` when given.
 
     ``prior`` overrides the prior named in the config (an :class:`apap_mi.prior.Prior` instance).
-    With ``resume``, ``out_dir/state.pt`` is continued to the same result as an uninterrupted run.
+    With ``resume``, ``out_dir/state.pt`` is continued to the same result as an uninterrupted run
+    (bitwise with ``config.deterministic``).
     """
+    config = config or DeformConfig()
+    with _DrJitThreads(1 if config.deterministic else None):
+        return _deform(mesh, edit, config, out_dir, resume, progress, prior)
+
+
+def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
     from apap_mi import outputs
 
-    config = (config or DeformConfig()).resolved(mesh, edit)
+    config = config.resolved(mesh, edit)
     if config.drop_floating:
         mesh, old_to_new = drop_small_components(mesh, edit.anchor_ids)
         edit = remap_edit(edit, old_to_new)

@@ -117,7 +117,8 @@ def test_second_stage_gradient_reaches_J_and_L_h_stays_bounded():
 
 def test_resume_reproduces_uninterrupted_run(inputs, monkeypatch):
     m, e, d = inputs
-    cfg = DeformConfig(iters_first=6, iters_second=6, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0)
+    cfg = DeformConfig(iters_first=6, iters_second=6, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0,
+                       deterministic=True)
     full = deform(m, e, cfg, out_dir=d / "full", prior=_tiny_prior(), progress=False)
 
     import apap_mi.deform as D
@@ -139,11 +140,8 @@ def test_resume_reproduces_uninterrupted_run(inputs, monkeypatch):
     assert (state["stage"], state["iteration"]) == (2, 3)
     monkeypatch.setattr(D, "handle_loss", real)
     resumed = deform(m, e, cfg, out_dir=d / "part", resume=True, prior=_tiny_prior(), progress=False)
-    # Equal up to the summation order of Dr.Jit's multithreaded scatter-adds in the render backward
-    # (float32 atomics): far below any change an iteration makes.
-    assert torch.allclose(resumed.J, full.J, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(resumed.history["L_h"], full.history["L_h"], rtol=1e-7)
-    assert len(resumed.history["L_h"]) == 12
+    assert torch.equal(resumed.J, full.J)
+    assert resumed.history["L_h"] == full.history["L_h"] and len(full.history["L_h"]) == 12
 
 
 def test_missing_weights_no_anchor_nan_target(inputs):

@@ -43,6 +43,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--checkpoint-every", type=int)
     g.add_argument("--frame-every", type=int)
     g.add_argument("--drop-floating", action="store_true", help="drop components without anchors instead of failing")
+    g.add_argument("--deterministic", action="store_true", help="bitwise reproducible runs (Dr.Jit on one thread)")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -50,8 +51,9 @@ def config_from_args(args: argparse.Namespace):
 
     names = {f.name for f in dataclasses.fields(DeformConfig)}
     given = {k: v for k, v in vars(args).items() if k in names and v is not None}
-    if not given.get("drop_floating"):
-        given.pop("drop_floating", None)
+    for flag in ("drop_floating", "deterministic"):
+        if not given.get(flag):
+            given.pop(flag, None)
     return DeformConfig(**given)
 
 
