@@ -7,7 +7,7 @@
   Copy this file for a new mesh, or load it with apap_mi.render.load_scene("pbr_compare", mesh=...),
   which fills in $mesh, $texture and $ground (the lowest y of the mesh, where the plane goes).
   Output is linear radiance. The camera looks at the origin from the front-right and above; the
-  `apap-mi render ... -views N` turntable rotates it about the y axis.
+  `apap-mi render ... --views N` turntable rotates it about the y axis.
 -->
 <scene version="3.0.0">
     <default name="mesh" value="mesh.obj"/>

@@ -74,6 +74,14 @@ def cube(center, side: float, color) -> Mesh:
     return Mesh(V=V, F=F, colors=np.tile(np.asarray(color, dtype=np.float32), (8, 1)))
 
 
+def textured_cube(side: float) -> Mesh:
+    """The cube at the origin with the pattern texture on each face (UV seams along every edge)."""
+    c = cube((0.0, 0.0, 0.0), side, (1.0, 1.0, 1.0))
+    TC = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    FTC = np.tile(np.array([[0, 1, 2], [0, 2, 3]]), (6, 1))  # faces come in pairs (a, b, c), (a, c, d)
+    return Mesh(V=c.V, F=c.F, TC=TC, FTC=FTC, texture=pattern_texture())
+
+
 def translation_gradients(renderer: Renderer, V0: torch.Tensor, losses, seeds) -> np.ndarray:
     """AD derivative of each loss w.r.t. translating all vertices along +x, one backward per render."""
     out = []
@@ -236,7 +244,7 @@ def test_no_kernel_recompilation_across_iterations():
     launch only kernels Dr.Jit already holds in memory."""
     import drjit as dr
 
-    mesh = cube((0.0, 0.0, 0.0), 0.6, (0.8, 0.3, 0.2))
+    mesh = textured_cube(0.6)
     renderer = Renderer(mesh, "3d", resolution=RES, spp=SPP)
     V0 = torch.tensor(mesh.V)
     rng = np.random.default_rng(0)
@@ -260,6 +268,8 @@ def test_no_kernel_recompilation_across_iterations():
 
 
 def test_shaded_look_is_differentiable_and_composited():
+    """Shaded cube over a green background: the composite is exact where the mesh is not, the lit
+    red faces stay red after the sRGB encoding, and the gradient is finite."""
     mesh = cube((0.0, 0.0, 0.0), 0.6, (0.8, 0.3, 0.2))
     renderer = Renderer(mesh, "3d", resolution=RES, spp=SPP, look="shaded")
     V = torch.tensor(mesh.V, requires_grad=True)
