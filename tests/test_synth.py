@@ -233,3 +233,18 @@ def test_synth_command_writes_the_apap_bench_layout(tmp_path):
             assert np.array_equal(by_position.handle_ids, e.handle_ids)
             target = load_mesh(bench_edit.handles_file.parent / "target.obj", normalise=False)
             assert np.allclose(target.V, e.target.V, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", CATEGORIES)
+def test_every_edit_of_more_samples_builds_a_closed_manifold_target(name):
+    from apap_mi.synth.primitives import remesh_problem
+
+    for seed in range(2, 6):
+        for e in make_edits(name, seed, dim="3d"):
+            for mesh in (e.source, e.target):
+                assert 2000 <= len(mesh.V) <= 20000
+                assert len(np.unique(face_components(mesh.F, len(mesh.V)))) == 1
+                h = np.median(np.linalg.norm(mesh.V[mesh.F[:, 1]] - mesh.V[mesh.F[:, 0]], axis=1))
+                assert remesh_problem(mesh.V, mesh.F, h) is None
+            assert e.part_names[e.labels[e.handle_id]] in e.moving_parts

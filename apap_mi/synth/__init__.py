@@ -4,7 +4,18 @@ Each family (:class:`~apap_mi.synth.family.Family`) has typed parameters θ with
 ``sample(seed)``, ``build(θ)`` (one connected watertight manifold mesh with part colours, normalised
 to the unit cube) and ``edits(θ)`` (one-parameter changes θ -> θ' whose plausible answer is build(θ')).
 :func:`make_edit` turns one into handles, anchors and the intended target shape, in 3D or as a 2D
-side view.
+side view::
+
+    from apap_mi.synth import CATEGORIES, family, make_edit
+    fam = family("table")
+    theta = fam.sample(0)
+    mesh = fam.build(theta)                     # ~6k vertices, remeshed for deformation
+    quick = fam.build(theta, remesh=False)      # the exact union in milliseconds (renders, samples)
+    edit = make_edit("table", 0, fam.edits(theta)[0][0], dim="2d")
+    edit.source, edit.target, edit.to_edit()    # 2D mesh, intended shape, apap_mi.edit.Edit
+
+Objects are built in metres standing on y = 0; their side view (the 2D rig: camera on +z, +y up)
+shows the profile that the family's edits change.
 """
 
 from apap_mi.synth.family import EditSpec, Family, as_dict, param, ranges, shape_fields, unit_frame

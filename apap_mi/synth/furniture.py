@@ -38,7 +38,7 @@ class TableParams:
     height: float = param(0.75, 0.55, 1.05, "floor to the top surface")
     top_thickness: float = param(0.045, 0.03, 0.07, "thickness of the top")
     leg_thickness: float = param(0.06, 0.04, 0.09, "side of the square legs")
-    leg_inset: float = param(0.05, 0.0, 0.12, "from the top's edge to the legs")
+    leg_inset: float = param(0.05, 0.01, 0.12, "from the top's edge to the legs (never flush: see CHAIR_OVERHANG)")
     palette: int = param(0, 0, 3, "colour scheme", integer=True, shape=False)
 
 
@@ -106,6 +106,11 @@ class ChairParams:
     palette: int = param(0, 0, 3, "colour scheme", integer=True, shape=False)
 
 
+CHAIR_OVERHANG = 0.004
+"""The seat overhangs the legs by this much (metres): no leg face is coplanar with a seat face, whose
+union would leave zero-area slivers that the remesher handles badly."""
+
+
 def chair_parts(p: ChairParams) -> list[Part]:
     wood = WOODS[p.palette]
     fabric = FABRICS[p.palette]
@@ -114,19 +119,20 @@ def chair_parts(p: ChairParams) -> list[Part]:
     parts = [Part("seat", seat, fabric)]
     y_in_seat = p.seat_height - 0.5 * p.seat_thickness
     top = p.seat_height + p.back_height
+    ex, ez = dx - CHAIR_OVERHANG, dz - CHAIR_OVERHANG  # outer faces of the legs
     for sz in (-1, 1):
-        z0, z1 = (dz - t, dz) if sz > 0 else (-dz, -dz + t)
-        parts.append(Part("leg", box([dx - t, 0.0, z0], [dx, y_in_seat, z1]), wood))
-        parts.append(Part("back_leg", box([-dx, 0.0, z0], [-dx + t, top, z1]), wood))
+        z0, z1 = (ez - t, ez) if sz > 0 else (-ez, -ez + t)
+        parts.append(Part("leg", box([ex - t, 0.0, z0], [ex, y_in_seat, z1]), wood))
+        parts.append(Part("back_leg", box([-ex, 0.0, z0], [-ex + t, top, z1]), wood))
     panel_h = min(p.back_panel, p.back_height - 0.05)
-    x0 = -dx + 0.5 * (t - p.back_thickness)
-    panel = box([x0, top - panel_h, -dz + 0.5 * t], [x0 + p.back_thickness, top - 0.01, dz - 0.5 * t])
+    x0 = -ex + 0.5 * (t - p.back_thickness)
+    panel = box([x0, top - panel_h, -ez + 0.5 * t], [x0 + p.back_thickness, top - 0.01, ez - 0.5 * t])
     parts.append(Part("back", panel, _shade(wood, 1.25)))
     return parts
 
 
 def _chair_back_top(p: ChairParams) -> np.ndarray:
-    return _p(-p.seat_depth / 2, p.seat_height + p.back_height, p.seat_width / 2)
+    return _p(-p.seat_depth / 2 + CHAIR_OVERHANG, p.seat_height + p.back_height, p.seat_width / 2 - CHAIR_OVERHANG)
 
 
 def _chair_seat_front(p: ChairParams) -> np.ndarray:
@@ -134,11 +140,13 @@ def _chair_seat_front(p: ChairParams) -> np.ndarray:
 
 
 def _chair_front_foot(p: ChairParams) -> np.ndarray:
-    return _p(p.seat_depth / 2 - p.leg_thickness / 2, 0.0, p.seat_width / 2 - p.leg_thickness / 2)
+    c = CHAIR_OVERHANG + p.leg_thickness / 2
+    return _p(p.seat_depth / 2 - c, 0.0, p.seat_width / 2 - c)
 
 
 def _chair_back_foot(p: ChairParams) -> np.ndarray:
-    return _p(-p.seat_depth / 2 + p.leg_thickness / 2, 0.0, p.seat_width / 2 - p.leg_thickness / 2)
+    c = CHAIR_OVERHANG + p.leg_thickness / 2
+    return _p(-p.seat_depth / 2 + c, 0.0, p.seat_width / 2 - c)
 
 
 CHAIR = Family(
@@ -172,6 +180,10 @@ class StoolParams:
     palette: int = param(0, 0, 3, "colour scheme", integer=True, shape=False)
 
 
+STOOL_RING = 0.8
+"""Tube radius of the foot ring, relative to the legs' radius."""
+
+
 def stool_parts(p: StoolParams) -> list[Part]:
     seat_col, leg_col = WOODS[p.palette], METALS[p.palette]
     seat = cylinder(0.0, 0.0, p.height - p.seat_thickness, p.height, p.seat_radius)
@@ -180,7 +192,8 @@ def stool_parts(p: StoolParams) -> list[Part]:
     for k in range(p.n_legs):
         a = 2 * np.pi * k / p.n_legs  # leg 0 on +x, in the side view's outline
         parts.append(Part("leg", cylinder(r * np.cos(a), r * np.sin(a), 0.0, p.height - 0.5 * p.seat_thickness, p.leg_radius), leg_col))
-    ring = torus([0.0, p.ring_height * p.height, 0.0], r, p.leg_radius, plane="xz")
+    # a tube thinner than the legs: equal radii would make ring and legs touch tangentially
+    ring = torus([0.0, p.ring_height * p.height, 0.0], r, STOOL_RING * p.leg_radius, plane="xz")
     parts.append(Part("ring", ring, _shade(leg_col, 1.2)))
     return parts
 
@@ -206,7 +219,7 @@ STOOL = Family(
         EditSpec("height", "taller", "shorter", _stool_rim, _stool_foot, ("seat",)),
         EditSpec("seat_radius", "seat_wider", "seat_narrower", _stool_rim, _stool_seat_centre, ("seat",), factor=1.2),
     ),
-    max_edge=lambda p: 2 * np.pi * p.leg_radius / 8,
+    max_edge=lambda p: 2 * np.pi * STOOL_RING * p.leg_radius / 7,
 )
 
 

@@ -110,8 +110,9 @@ def mug_parts(p: MugParams) -> list[Part]:
     profile = np.array([[0.0, 0.0], [R, 0.0], [R, H], [r_in, H], [r_in, p.bottom], [0.0, p.bottom]])
     cup = revolve(profile)
     xc, yc, a = _mug_handle(p)
-    # The ring's inner half would show inside the cup: remove what lies in the cavity.
-    cavity = cylinder(0.0, 0.0, p.bottom, H + 0.01, r_in)
+    # The ring's inner half would show inside the cup: remove what lies in the cavity. The cutter
+    # reaches a third into the wall, so the cut never coincides with the inner wall's surface.
+    cavity = cylinder(0.0, 0.0, p.bottom, H + 0.01, r_in + p.wall / 3)
     handle = torus([xc, yc, 0.0], a, p.handle_thickness, plane="xy") - cavity
     return [Part("body", cup, color), Part("handle", handle, _shade(color, 0.85))]
 
