@@ -1,0 +1,172 @@
+"""Wall time and peak memory of full default APAP edits with the embedded prior on this machine.
+
+Two cases, each run in a fresh process so its peak memory is its own:
+
+- 2d: the APAP-Synth 2D table (benchmark seed 20000, edit 'taller'), about 5k faces;
+- 3d: the APAP-Synth 3D table (same seed and edit), about 11k faces.
+
+Alg. 1 runs with the paper's defaults (M = 300, N = 700 in 2D / 1000 in 3D, LoRA 60 / 200 steps, the
+embedded prior's render preset) unless flags reduce them. The table gives the LoRA time, each stage's
+total and its breakdown from ``report.json`` (solve / render / prior / backward / step), the whole
+``deform`` call, and the peak resident memory of the process (``resource.getrusage``, which includes
+the interpreter, torch and Dr.Jit). Goals: 2D <= 5 min, 3D <= 10 min, <= 4 GB.
+
+    python experiments/bench_deform.py                   # both cases, paper defaults
+    python experiments/bench_deform.py --quick           # 20 + 20 iterations, 5 LoRA steps (a check)
+
+Writes ``bench_deform.{md,json}`` (``bench_deform_quick.*`` with --quick) into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments import common  # noqa: E402
+from experiments.common import Column  # noqa: E402
+
+CASES = {"2d": ("table", 20000, "taller", "2d"), "3d": ("table", 20000, "taller", "3d")}
+GOALS = {"2d": 300.0, "3d": 600.0}
+"""Wall-time goals (seconds) of the whole deform call."""
+MEMORY_GOAL_GB = 4.0
+QUICK = {"iters_first": 20, "iters_second": 20, "lora_steps": 5}
+BREAKDOWN = ("solve", "render", "prior", "backward", "step")
+
+
+def child(args) -> int:
+    """Run one case in this process and write its measurements to ``args.json``."""
+    import resource
+
+    import torch
+
+    from apap_mi.deform import DeformConfig, deform
+    from apap_mi.synth import make_edit
+
+    category, seed, edit_name, dim = CASES[args.child]
+    t0 = time.perf_counter()
+    e = make_edit(category, seed, edit_name, dim)
+    build_seconds = time.perf_counter() - t0
+    settings = json.loads(args.settings)
+    config = DeformConfig(**settings, frame_every=args.frame_every)
+    with tempfile.TemporaryDirectory(prefix="apap_bench_") as tmp:
+        t0 = time.perf_counter()
+        result = deform(e.source, e.to_edit(), config, out_dir=tmp, progress=args.progress)
+        wall = time.perf_counter() - t0
+        report = json.loads((Path(tmp) / "report.json").read_text())
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    out = {
+        "case": args.child, "category": category, "seed": seed, "edit": edit_name,
+        "vertices": len(e.source.V), "faces": len(e.source.F), "build_seconds": build_seconds,
+        "deform_seconds": wall, "seconds": report["seconds"], "lora": report.get("lora"),
+        "config": report["config"], "prior": report["prior"], "iterations": report["iterations"],
+        "handle_error_before": result.handle_error_before, "handle_error_after": result.handle_error_after,
+        "peak_rss_gb": peak_kib / 2**20, "torch_threads": torch.get_num_threads(),
+    }
+    Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cases", nargs="+", choices=sorted(CASES), default=sorted(CASES))
+    p.add_argument("--prior", choices=("tiny", "none"), default="tiny", help="the embedded prior (default)")
+    p.add_argument("--model", help="a train-prior folder instead of the shipped weights")
+    p.add_argument("--iters-first", type=int)
+    p.add_argument("--iters-second", type=int)
+    p.add_argument("--lora-steps", type=int)
+    p.add_argument("--frame-every", type=int, default=10, help="optim.gif frames as a user run writes them (default 10)")
+    p.add_argument("--quick", action="store_true", help=f"reduced iterations {QUICK}")
+    p.add_argument("--progress", action="store_true")
+    p.add_argument("--out", type=Path, default=common.RESULTS)
+    p.add_argument("--child", choices=sorted(CASES), help=argparse.SUPPRESS)
+    p.add_argument("--json", help=argparse.SUPPRESS)
+    p.add_argument("--settings", help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.child:
+        return child(args)
+    settings = {"prior": args.prior, "model": args.model}
+    for name in ("iters_first", "iters_second", "lora_steps"):
+        value = getattr(args, name)
+        if value is None and args.quick:
+            value = QUICK[name]
+        if value is not None:
+            settings[name] = value
+    fingerprint = common.RunSettings(prior=args.prior, model=args.model).fingerprint()
+    results = []
+    for case in args.cases:
+        with tempfile.TemporaryDirectory() as tmp:
+            out_json = Path(tmp) / "bench.json"
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--child", case, "--json", str(out_json),
+                   "--settings", json.dumps(settings), "--frame-every", str(args.frame_every)]
+            if args.progress:
+                cmd.append("--progress")
+            print(f"[bench_deform] {case}: {' '.join(cmd[2:4])} ...", flush=True)
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=not args.progress, text=True)
+            if proc.returncode != 0:
+                raise SystemExit(f"error: the {case} case failed:\n{proc.stderr if proc.stderr else ''}")
+            r = json.loads(out_json.read_text())
+            r["process_seconds"] = time.perf_counter() - t0
+        results.append(r)
+        print(f"[bench_deform] {case}: {r['faces']} faces, deform {r['deform_seconds']:.0f} s, "
+              f"peak {r['peak_rss_gb']:.2f} GB", flush=True)
+
+    rows = []
+    for r in results:
+        s = r["seconds"]
+        row = {"case": r["case"], "faces": r["faces"], "M": r["iterations"]["first"], "N": r["iterations"]["second"],
+               "lora_steps": r["config"]["lora_steps"], "resolution": r["config"]["resolution"],
+               "lora_s": (r["lora"] or {}).get("seconds"),
+               "stage1_s": s.get("stage1", {}).get("total"), "stage2_s": s.get("stage2", {}).get("total"),
+               "total_s": r["deform_seconds"], "goal_s": GOALS[r["case"]], "peak_gb": r["peak_rss_gb"]}
+        stage2 = s.get("stage2", {})
+        for k in BREAKDOWN:
+            row[f"s2_{k}"] = stage2.get(k)
+        n2 = max(row["N"], 1)
+        row["s2_per_iter"] = stage2.get("total", 0.0) / n2 if row["N"] else None
+        row["time_goal"] = "met" if row["total_s"] <= row["goal_s"] else "missed"
+        row["memory_goal"] = "met" if row["peak_gb"] <= MEMORY_GOAL_GB else "missed"
+        rows.append(row)
+    columns = [Column("case", "case", "{}"), Column("faces", "faces", "{}"), Column("M", "M", "{}"), Column("N", "N", "{}"),
+               Column("lora_steps", "LoRA steps", "{}"), Column("resolution", "render px", "{}"),
+               Column("lora_s", "LoRA s", "{:.1f}"), Column("stage1_s", "stage 1 s", "{:.1f}"),
+               Column("stage2_s", "stage 2 s", "{:.1f}"), Column("total_s", "deform s", "{:.1f}"),
+               Column("goal_s", "goal s", "{:.0f}"), Column("time_goal", "time goal", "{}"),
+               Column("peak_gb", "peak GB", "{:.2f}"), Column("memory_goal", "≤ 4 GB", "{}")]
+    breakdown = [Column("case", "case", "{}"), Column("s2_per_iter", "stage 2 s / iter", "{:.3f}")] + [
+        Column(f"s2_{k}", f"{k} s", "{:.1f}") for k in BREAKDOWN]
+    machine = common.machine()
+    notes = "\n".join([
+        f"- Prior: `{args.prior}` (weights {fingerprint}); settings beyond the paper's defaults: "
+        f"{ {k: v for k, v in settings.items() if k not in ('prior', 'model')} or 'none'}"
+        + (" (--quick: NOT the full default edit)" if args.quick else "") + ".",
+        f"- 'deform s' is the whole `deform` call (LoRA, both stages, final solve, output files with optim.gif "
+        f"frames every {args.frame_every} iterations); building the edit is not included.",
+        "- Peak memory: `ru_maxrss` of the process that ran the case (Python, torch, Dr.Jit and the mesh).",
+        f"- Machine: {machine['processor']}, {machine['cpus']} CPUs, torch {machine['torch']}, "
+        f"torch threads {results[0]['torch_threads'] if results else '?'}; other processes may share the CPUs.",
+    ])
+    sections = [("", common.markdown_table(rows, columns)), ("Stage 2 breakdown", common.markdown_table(rows, breakdown)),
+                ("Notes", notes)]
+    stem = args.out / ("bench_deform_quick" if args.quick else "bench_deform")
+    data = {"rows": rows, "runs": results, "settings": settings, "weights": fingerprint, "quick": args.quick,
+            "goals": {"seconds": GOALS, "memory_gb": MEMORY_GOAL_GB}, "machine": machine}
+    written = common.write_report(stem, "Benchmark: full APAP edits with the embedded prior", sections, data)
+    print(common.markdown_table(rows, columns))
+    print("[experiments] wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

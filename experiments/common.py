@@ -1,0 +1,1064 @@
+"""Shared machinery of the experiment scripts: edits, methods, a resumable batch runner, metrics, tables.
+
+An experiment is a list of *tasks* (one edit of one mesh: an APAP-Synth edit built on the fly, or an
+APAP-Bench keypoint folder) times a list of *methods* (ARAP, APAP and its ablations). Every run lives in
+
+    <runs>/<settings tag>/<task id>/case.json + case.npz      the source, the edit, the intended shape
+    <runs>/<settings tag>/<task id>/<method>/                 deform's outputs (deformed.obj, report.json, ...)
+        result.npz       the deformed vertices (normalised units)
+        giqa.npy         the canonical renders scored by k-NN GIQA (uint8)
+        metrics.json     written last: a folder with it is a finished run, kept by a resumed batch
+
+so an interrupted batch resumes where it stopped, and two scripts with the same settings (Table 1 and
+the ablation grid) share their runs. The settings tag names the prior, its weights' fingerprint and
+the reduced iteration counts, so runs with other settings are never mixed up. Tasks run in a process
+pool (``--jobs N``), one task per worker at a time, all methods of a task in a row.
+
+Metrics (``apap_mi.metrics``): handle error (mean distance of the edit's handles to their targets,
+normalised units), distance to the intended shape build(θ') (2D: 1 - silhouette IoU; both: symmetric
+Chamfer), distance to the family (the same minimised over the family's parameters, by searches started
+from θ and from θ'), and k-NN GIQA (k = 12) against renders of family samples drawn with the reference seeds
+of ``apap_mi.prior.train_tiny`` (disjoint from the prior's training seeds and from the benchmark seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import os
+import platform
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+import apap_mi  # noqa: E402,F401  (selects libLLVM before anything imports drjit)
+from apap_mi.prior.train_tiny import BENCHMARK_SEED_START, REFERENCE_SEEDS, TRAIN_SEEDS  # noqa: E402
+
+RESULTS = REPO / "experiments" / "results"
+"""Where the tables and figures that are kept in the repository go."""
+RUNS = REPO / "experiments" / "runs"
+"""Default root of the per-edit run folders (not versioned)."""
+
+GIQA_RESOLUTION = 64
+"""Side of the canonical renders scored by k-NN GIQA (``default_features`` works at 64 px)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Methods
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of a comparison: ARAP, or Alg. 1 with some :class:`apap_mi.deform.DeformConfig` fields changed."""
+
+    key: str
+    """Folder name of its runs."""
+    label: str
+    """Row name in tables and figures."""
+    arap: bool = False
+    """libigl ARAP (the paper's baseline) instead of Alg. 1."""
+    overrides: tuple[tuple[str, object], ...] = ()
+    """DeformConfig fields set for this method (the ablation switch)."""
+
+
+METHODS: dict[str, Method] = {m.key: m for m in (
+    Method("arap", "ARAP", arap=True),
+    Method("lh_only", "Ours (L_h only)", overrides=(("stages", "first"),)),
+    Method("no_lora", "Ours (no LoRA)", overrides=(("lora", False),)),
+    Method("second_only", "Ours (SecondStage only)", overrides=(("stages", "second"),)),
+    Method("arap_init", "Ours (ARAP init.)", overrides=(("init", "arap"),)),
+    Method("poisson_init", "Ours (Poisson init.)", overrides=(("init", "poisson"),)),
+    Method("ours", "Ours"),
+)}
+"""Every method the scripts compare, by key."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Run settings
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """The DeformConfig fields shared by every Alg. 1 run of a batch; None means the paper's default."""
+
+    prior: str = "tiny"
+    """'tiny' (embedded DDPM), 'sd' (Stable Diffusion, needs ``model``) or 'none' (no SDS: every Alg. 1
+    method reduces to L_h only; for tests of the machinery)."""
+    model: str | None = None
+    """Prior weights: a diffusers folder for 'sd', a ``train-prior`` folder for 'tiny' (default: shipped)."""
+    iters_first: int = 300
+    """M."""
+    iters_second: int | None = None
+    """N (None: 700 in 2D, 1000 in 3D)."""
+    lora_steps: int | None = None
+    """LoRA steps (None: 60 in 2D, 200 in 3D)."""
+    resolution: int | None = None
+    """Render resolution of the optimisation (None: the prior's preset)."""
+    spp: int = 4
+    """Samples per pixel of the differentiable renders."""
+    seed: int = 0
+    """Seed of Alg. 1's random choices."""
+    device: str = "cpu"
+    """Torch device of the optimisation."""
+    family_candidates: int = 12
+    """Distance to the family: family samples of the coarse pass of each search (a metric setting)."""
+    family_evals: int = 40
+    """Distance to the family: Nelder-Mead evaluations of each search (a metric setting)."""
+
+    def family_fit(self):
+        """The :class:`apap_mi.metrics.FamilyFitConfig` of one of the two searches (from θ, from θ')."""
+        from apap_mi.metrics import FamilyFitConfig
+
+        return FamilyFitConfig(n_candidates=self.family_candidates, starts=1, max_evals=self.family_evals)
+
+    def deform_config(self, method: Method, object_name: str | None = None):
+        from apap_mi.deform import DeformConfig
+
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.name.startswith("family_")}
+        return DeformConfig(**fields, object_name=object_name, frame_every=0, **dict(method.overrides))
+
+    def fingerprint(self) -> str:
+        """What identifies the prior's weights: a hash of the tiny prior's weight file, the SD model's name."""
+        if self.prior == "tiny":
+            from apap_mi.prior.tiny import WEIGHTS_FILE, default_weights_dir
+
+            path = (Path(self.model) if self.model else default_weights_dir()) / WEIGHTS_FILE
+            if not path.is_file():
+                raise SystemExit(
+                    f"error: no embedded prior weights at {path}; train them with `apap-mi train-prior`, "
+                    "pass --model DIR, or use --prior none (L_h only) to try the scripts")
+            return hashlib.sha1(path.read_bytes()).hexdigest()[:10]
+        if self.prior == "sd":
+            if not self.model:
+                raise SystemExit("error: --prior sd needs --model PATH (a local Stable Diffusion 2.1-base folder)")
+            return hashlib.sha1(str(Path(self.model).resolve()).encode()).hexdigest()[:10]
+        return "none"
+
+    def tag(self) -> str:
+        """Folder name of this batch's runs: readable settings plus a hash of everything."""
+        # The weights, not the folder they were read from, identify the prior (a copy gives the same runs).
+        fields = {k: v for k, v in dataclasses.asdict(self).items() if k != "model"}
+        blob = json.dumps({**fields, "weights": self.fingerprint()}, sort_keys=True)
+        short = hashlib.sha1(blob.encode()).hexdigest()[:8]
+        part = lambda v: "def" if v is None else str(v)  # noqa: E731
+        return (f"{self.prior}-M{self.iters_first}-N{part(self.iters_second)}-L{part(self.lora_steps)}"
+                f"-R{part(self.resolution)}-spp{self.spp}-s{self.seed}-{short}")
+
+    def describe(self) -> dict:
+        return {**dataclasses.asdict(self), "weights": self.fingerprint()}
+
+
+def add_settings_arguments(p: argparse.ArgumentParser, quick: dict) -> None:
+    """Flags of :class:`RunSettings`, ``--quick``, ``--jobs`` and ``--runs``; ``quick`` holds the reduced values."""
+    d = RunSettings()
+    g = p.add_argument_group("Alg. 1 settings (default: the paper's; --quick: reduced)")
+    g.add_argument("--prior", choices=("tiny", "sd", "none"), default=d.prior,
+                   help="image prior (default: the embedded 'tiny'); 'none' only tests the machinery")
+    g.add_argument("--model", help="prior weights: SD folder for --prior sd, train-prior folder for tiny")
+    g.add_argument("--iters-first", type=int, help=f"M (default {d.iters_first}; --quick {quick['iters_first']})")
+    g.add_argument("--iters-second", type=int, help=f"N (default 700 in 2D / 1000 in 3D; --quick {quick['iters_second']})")
+    g.add_argument("--lora-steps", type=int, help=f"LoRA steps (default 60 / 200; --quick {quick['lora_steps']})")
+    g.add_argument("--resolution", type=int, help="render resolution of the optimisation (default: prior preset)")
+    g.add_argument("--spp", type=int, default=d.spp)
+    g.add_argument("--seed", type=int, default=d.seed, help="seed of Alg. 1 (default 0)")
+    g.add_argument("--device", default=d.device, help="torch device (default cpu)")
+    g.add_argument("--family-candidates", type=int, help=f"distance to the family: coarse samples per search "
+                   f"(default {d.family_candidates}; --quick {quick.get('family_candidates', d.family_candidates)})")
+    g.add_argument("--family-evals", type=int, help=f"distance to the family: Nelder-Mead evaluations per search "
+                   f"(default {d.family_evals}; --quick {quick.get('family_evals', d.family_evals)})")
+    p.add_argument("--quick", action="store_true", help="reduced sizes: runs in a few minutes on a 2-core CPU")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--runs", type=Path, default=RUNS, help=f"root of the per-edit run folders (default {RUNS})")
+    p.add_argument("--progress", action="store_true", help="progress bars of each optimisation")
+
+
+def settings_from_args(args: argparse.Namespace, quick: dict) -> RunSettings:
+    """RunSettings from the flags: explicit flags win, then ``--quick``'s values, then the paper's defaults."""
+    d = RunSettings()
+
+    def pick(name: str):
+        value = getattr(args, name)
+        if value is None and args.quick:
+            value = quick.get(name)
+        return getattr(d, name) if value is None else value
+
+    return RunSettings(prior=args.prior, model=args.model, iters_first=pick("iters_first"),
+                       iters_second=pick("iters_second"), lora_steps=pick("lora_steps"), resolution=pick("resolution"),
+                       spp=args.spp, seed=args.seed, device=args.device, family_candidates=pick("family_candidates"),
+                       family_evals=pick("family_evals"))
+
+
+# ----------------------------------------------------------------------------------------------
+# Tasks: what is edited
+
+
+@dataclass
+class Instance:
+    """One edit ready to run: the source, the edit and, where known, its plausible answer."""
+
+    id: str
+    dim: str
+    source: object  # apap_mi.geometry.Mesh
+    edit: object  # apap_mi.edit.Edit
+    object_name: str
+    target: object | None = None  # the intended shape build(θ'), in the source's frame
+    category: str | None = None  # APAP-Synth family, for the distance to the family and the GIQA reference
+    params: object | None = None  # θ (the family fit starts there)
+    params_edited: object | None = None  # θ' (the family fit also starts there)
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SynthTask:
+    """An APAP-Synth edit: ``make_edit(category, seed, edit_name, dim)``."""
+
+    category: str
+    seed: int
+    edit_name: str
+    dim: str
+    planar_vertices: int = 3000
+    """Vertices aimed at by the 2D side-view mesh (``PlanarConfig.n_vertices``)."""
+
+    @property
+    def id(self) -> str:
+        return f"{self.dim}_{self.category}_{self.seed}_{self.edit_name}"
+
+    def load(self) -> Instance:
+        from apap_mi.synth import PlanarConfig, make_edit
+        from apap_mi.synth.family import as_dict
+
+        e = make_edit(self.category, self.seed, self.edit_name, self.dim, PlanarConfig(n_vertices=self.planar_vertices))
+        return Instance(self.id, self.dim, e.source, e.to_edit(), e.source.object_name or self.category, e.target,
+                        self.category, e.params, e.params_edited, {"kind": "apap-synth", "category": self.category, "seed": self.seed,
+                                                  "edit": self.edit_name, "dim": self.dim, "theta": as_dict(e.params),
+                                                  "theta_edited": as_dict(e.params_edited)})
+
+
+@dataclass(frozen=True)
+class BenchTask:
+    """An APAP-Bench edit: ``<object>/mesh.obj`` with one keypoint folder."""
+
+    mesh_path: str
+    handles_file: str
+    anchors_file: str
+    object_name: str
+    edit_id: str
+
+    @property
+    def id(self) -> str:
+        return f"{Path(self.mesh_path).parent.name}_{self.edit_id}"
+
+    def load(self) -> Instance:
+        from apap_mi.edit import read_keypoints
+        from apap_mi.geometry import load_mesh
+        from apap_mi.synth import CATEGORIES, family
+
+        mesh = load_mesh(self.mesh_path, object_name=self.object_name)
+        edit = read_keypoints(self.handles_file, self.anchors_file, mesh)
+        info = {"kind": "apap-bench", "mesh": self.mesh_path, "edit": self.edit_id, "object_name": self.object_name}
+        target = category = params = params_edited = None
+        # Folders written by `apap-mi synth` also carry the intended shape and the family.
+        target_file = Path(self.handles_file).parent / "target.obj"
+        meta_file = Path(self.mesh_path).parent / "metadata.json"
+        meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+        if target_file.is_file():
+            target = load_mesh(target_file, normalise=False)
+            target = target.with_vertices(mesh.normalization.to_unit(target.V))
+            if mesh.is_planar:
+                target.V[:, 2] = 0.0
+        if meta.get("category") in CATEGORIES:
+            category = meta["category"]
+            fam = family(category)
+            names = {f.name for f in dataclasses.fields(fam.params_type)}
+            if isinstance(meta.get("theta"), dict) and set(meta["theta"]) == names:
+                params = fam.params_type(**meta["theta"])
+            edited = (meta.get("edits") or {}).get(self.edit_id, {}).get("theta_edited")
+            if isinstance(edited, dict) and set(edited) == names:
+                params_edited = fam.params_type(**edited)
+        return Instance(self.id, "2d" if mesh.is_planar else "3d", mesh, edit, self.object_name, target, category,
+                        params, params_edited, info)
+
+
+@dataclass(frozen=True)
+class FileTask:
+    """A user's mesh file with an edit JSON (``apap-mi deform`` inputs)."""
+
+    mesh_path: str
+    edit_path: str
+    object_name: str | None = None
+
+    @property
+    def id(self) -> str:
+        return f"{Path(self.mesh_path).stem}_{Path(self.edit_path).stem}"
+
+    def load(self) -> Instance:
+        from apap_mi.edit import read_edit_json
+        from apap_mi.geometry import load_mesh
+
+        mesh = load_mesh(self.mesh_path, object_name=self.object_name)
+        edit = read_edit_json(self.edit_path, mesh)
+        return Instance(self.id, "2d" if mesh.is_planar else "3d", mesh, edit, mesh.object_name or mesh.name,
+                        info={"kind": "file", "mesh": self.mesh_path, "edit": self.edit_path})
+
+
+def synth_tasks(dim: str, n: int, categories=None, first_seed: int = BENCHMARK_SEED_START,
+                planar_vertices: int = 3000) -> list[SynthTask]:
+    """``n`` APAP-Synth benchmark edits in ``dim``: categories in turn, seeds first_seed, first_seed + 1, ...
+
+    Round k takes seed ``first_seed + k`` of each category and its (k mod #edits)-th edit that shows in
+    ``dim``, so a longer list extends a shorter one and every category and edit type comes up.
+    """
+    from apap_mi.synth import CATEGORIES, edit_names, family
+
+    if first_seed < BENCHMARK_SEED_START:
+        raise ValueError(f"benchmark seeds start at {BENCHMARK_SEED_START} (below are the prior's training and "
+                         f"reference seeds); got {first_seed}")
+    categories = list(categories or CATEGORIES)
+    out: list[SynthTask] = []
+    k = 0
+    while len(out) < n:
+        for c in categories:
+            fam = family(c)
+            names = edit_names(fam, fam.sample(first_seed + k), dim)
+            if names and len(out) < n:
+                out.append(SynthTask(c, first_seed + k, names[k % len(names)], dim, planar_vertices))
+        k += 1
+        if k > 1000 and not out:
+            raise ValueError(f"no edit of {categories} shows in {dim}")
+    return out
+
+
+def bench_tasks(root, lora_root=None, limit: int | None = None) -> list[BenchTask]:
+    """Every edit of an APAP-Bench folder (:func:`apap_mi.bench.load_bench`), in order; at most ``limit``."""
+    from apap_mi.bench import load_bench
+
+    out = []
+    for item in load_bench(root, lora_root):
+        for e in item.edits:
+            out.append(BenchTask(str(item.mesh_path), str(e.handles_file), str(e.anchors_file), item.object_name, e.id))
+    return out[:limit] if limit else out
+
+
+# ----------------------------------------------------------------------------------------------
+# Saving and loading an instance (so figures and tables never rebuild it)
+
+
+def _mesh_arrays(prefix: str, mesh) -> dict:
+    out = {f"{prefix}_V": mesh.V, f"{prefix}_F": mesh.F}
+    for name in ("TC", "FTC", "texture", "colors"):
+        value = getattr(mesh, name)
+        if value is not None:
+            out[f"{prefix}_{name}"] = value
+    return out
+
+
+def _mesh_from(z, prefix: str, name: str, object_name: str | None):
+    from apap_mi.geometry import Mesh
+
+    get = lambda k: z[f"{prefix}_{k}"] if f"{prefix}_{k}" in z else None  # noqa: E731
+    return Mesh(V=z[f"{prefix}_V"], F=z[f"{prefix}_F"], TC=get("TC"), FTC=get("FTC"), texture=get("texture"),
+                colors=get("colors"), name=name, object_name=object_name)
+
+
+def save_instance(folder: Path, inst: Instance) -> None:
+    from apap_mi.outputs import atomic_write_bytes, atomic_write_json
+
+    arrays = {**_mesh_arrays("source", inst.source), "handle_ids": inst.edit.handle_ids,
+              "handle_targets": inst.edit.handle_targets, "anchor_ids": inst.edit.anchor_ids,
+              "anchor_targets": inst.edit.anchor_targets}
+    if inst.target is not None:
+        arrays.update(_mesh_arrays("target", inst.target))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(folder / "case.npz", buf.getvalue())
+    from apap_mi.synth.family import as_dict
+
+    atomic_write_json(folder / "case.json", {
+        "id": inst.id, "dim": inst.dim, "object_name": inst.object_name, "category": inst.category,
+        "params": as_dict(inst.params) if inst.params is not None else None,
+        "params_edited": as_dict(inst.params_edited) if inst.params_edited is not None else None,
+        "region_radius": inst.edit.region_radius,
+        "vertices": len(inst.source.V), "faces": len(inst.source.F), **{"info": inst.info}})
+
+
+def load_instance(folder: Path) -> Instance:
+    from apap_mi.edit import Edit
+
+    meta = json.loads((folder / "case.json").read_text())
+    with np.load(folder / "case.npz") as z:
+        z = dict(z)
+    source = _mesh_from(z, "source", meta["id"], meta["object_name"])
+    target = _mesh_from(z, "target", meta["id"] + "_target", meta["object_name"]) if "target_V" in z else None
+    edit = Edit(z["handle_ids"], z["handle_targets"], z["anchor_ids"], z["anchor_targets"], meta["region_radius"])
+    params = params_edited = None
+    if meta["category"]:
+        from apap_mi.synth import family
+
+        P = family(meta["category"]).params_type
+        params = P(**meta["params"]) if meta.get("params") else None
+        params_edited = P(**meta["params_edited"]) if meta.get("params_edited") else None
+    return Instance(meta["id"], meta["dim"], source, edit, meta["object_name"], target, meta["category"], params,
+                    params_edited, meta["info"])
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics of one result
+
+
+def unit_box(V: np.ndarray, planar: bool) -> np.ndarray:
+    """Vertices (V, 3) centred and scaled into their own unit square (xy, planar) or unit cube."""
+    V = np.asarray(V, dtype=np.float64)
+    dims = slice(0, 2) if planar else slice(0, 3)
+    lo, hi = V[:, dims].min(axis=0), V[:, dims].max(axis=0)
+    out = V.copy()
+    out[:, dims] = (V[:, dims] - 0.5 * (lo + hi)) / max(float(np.max(hi - lo)), 1e-12)
+    if planar:
+        out[:, 2] = 0.0
+    return out
+
+
+def giqa_renders(mesh, planar: bool, resolution: int = GIQA_RESOLUTION) -> np.ndarray:
+    """(views, R, R, 3) images scored by k-NN GIQA: the shape in its own unit box, canonical views.
+
+    2D: the unlit side view; 3D: four shaded views (yaw 0/90/180/270, 20 degrees above), as
+    :func:`apap_mi.metrics.canonical_renders`. Rescaling to the unit box makes the score about the
+    shape, not its size (a taller table is still a table), as the reference renders are of normalised
+    family samples.
+    """
+    from apap_mi.metrics import canonical_renders
+
+    boxed = mesh.with_vertices(unit_box(mesh.V, planar))
+    if planar and mesh.colors is None and mesh.has_texture:
+        # A textured 2D mesh without vertex colours (an APAP-Bench 2D picture): the rasteriser would show a
+        # plain silhouette, so render its texture, unlit, from a camera that frames the same 1.2-wide square.
+        import torch
+
+        from apap_mi.render import Renderer
+
+        R = Renderer(boxed, views=[(0.0, 0.0, 1.2)], resolution=resolution, spp=4, look="unlit")
+        with torch.no_grad():
+            rgb, _ = R(torch.as_tensor(boxed.V, dtype=torch.float32), view=0, seed=0, background=(1.0, 1.0, 1.0),
+                       need_mask=False)
+        return rgb.numpy()[None]
+    return canonical_renders(boxed, resolution)
+
+
+def evaluate(inst: Instance, V: np.ndarray, fit=None) -> dict:
+    """Plausibility metrics of the result ``V`` (V, 3) of ``inst`` (normalised units).
+
+    ``fit``: the FamilyFitConfig of each search for the distance to the family (default: metrics' default).
+    """
+    from apap_mi import metrics
+
+    mesh = inst.source.with_vertices(V)
+    out = {"handle_error": metrics.handle_error(V, inst.edit.handle_ids, inst.edit.handle_targets)}
+    if inst.target is not None:
+        out["chamfer_to_intended"] = metrics.chamfer(V, inst.source.F, inst.target.V, inst.target.F, n=10000)
+        if inst.dim == "2d":
+            out["iou_distance_to_intended"] = metrics.silhouette_iou_distance(mesh, inst.target)
+    if inst.category is not None:
+        out.update(family_fit_of(mesh, inst, fit))
+    return out
+
+
+def family_fit_of(mesh, inst: Instance, fit=None) -> dict:
+    """Distance to the family: the best of two bounded searches, started from θ and from θ'.
+
+    The distance is a minimum over the family, so every search gives an upper bound; one started from
+    θ alone often misses the intended member θ' in 2D, where 1 - IoU of thin parts is a rugged
+    objective (a taller table's top no longer overlaps the source's).
+    """
+    from apap_mi import metrics
+
+    fit = fit if fit is not None else metrics.FamilyFitConfig(starts=1)
+    starts = [p for p in (inst.params, inst.params_edited) if p is not None] or [None]
+    fits = [metrics.family_distance(mesh, inst.category, init=p, config=fit) for p in starts]
+    best = min(fits, key=lambda f: f.distance)
+    return {"family_distance": best.distance, "family_fit_seconds": sum(f.seconds for f in fits)}
+
+
+def shape_distance(row: dict, dim: str) -> float | None:
+    """The issue's 'distance to the intended shape': 1 - IoU in 2D, Chamfer in 3D."""
+    return row.get("iou_distance_to_intended" if dim == "2d" else "chamfer_to_intended")
+
+
+# ----------------------------------------------------------------------------------------------
+# Running one task
+
+
+def method_dir(root: Path, task_id: str, method: str) -> Path:
+    return root / task_id / method
+
+
+def is_done(root: Path, task_id: str, method: str) -> bool:
+    return (method_dir(root, task_id, method) / "metrics.json").is_file()
+
+
+def _run_method(inst: Instance, method: Method, settings: RunSettings, out: Path, progress: bool) -> dict:
+    """Run one method on one instance into ``out``; returns its metrics (and writes metrics.json last)."""
+    from apap_mi.outputs import atomic_write_bytes, atomic_write_json
+
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    info: dict = {"method": method.key, "label": method.label}
+    if method.arap:
+        from apap_mi.baselines import arap, run_arap_to_folder
+
+        report = run_arap_to_folder(inst.source, inst.edit, out, resolution=256)
+        edit_used = inst.edit.with_regions(inst.source.V, handles=inst.source.is_planar, anchors=True)
+        V = arap(inst.source, edit_used).V  # the same call as run_arap_to_folder (it keeps no vertices)
+        info["seconds"] = {"total": report["seconds"]}
+    else:
+        from apap_mi.deform import DeformError, deform
+
+        config = settings.deform_config(method, inst.object_name)
+        lora_cache = out.parent / "lora_cache"
+        if config.lora and lora_cache.is_dir() and not (out / "lora").is_dir():
+            # The LoRA depends only on the source's renders and the settings: train it once per edit.
+            import shutil
+
+            shutil.copytree(lora_cache, out / "lora")
+        resume = (out / "state.pt").is_file() and not (out / "report.json").is_file()
+        try:
+            result = deform(inst.source, inst.edit, config, out_dir=out, resume=resume, progress=progress)
+        except DeformError:
+            if not resume:
+                raise
+            result = deform(inst.source, inst.edit, config, out_dir=out, resume=False, progress=progress)
+        if config.lora and (out / "lora").is_dir() and not lora_cache.is_dir():
+            import shutil
+
+            shutil.copytree(out / "lora", lora_cache)
+        V = result.mesh.V
+        info["seconds"] = {"total": sum(s["total"] for s in result.seconds.values()), **result.seconds}
+        info["final_L_h"] = result.history["L_h"][-1] if result.history["L_h"] else None
+        report = json.loads((out / "report.json").read_text())
+        info["lora"] = (report.get("lora") or {}).get("status")
+    info["wall_seconds"] = time.perf_counter() - t0
+    buf = io.BytesIO()
+    np.savez_compressed(buf, V=V)
+    atomic_write_bytes(out / "result.npz", buf.getvalue())
+    images = giqa_renders(inst.source.with_vertices(V), inst.dim == "2d")
+    buf = io.BytesIO()
+    np.save(buf, (np.clip(images, 0, 1) * 255 + 0.5).astype(np.uint8))
+    atomic_write_bytes(out / "giqa.npy", buf.getvalue())
+    metrics = {**info, **evaluate(inst, V, settings.family_fit())}
+    atomic_write_json(out / "metrics.json", metrics)
+    (out / "state.pt").unlink(missing_ok=True)  # a finished run needs no checkpoint (3 MB for 10k faces)
+    return metrics
+
+
+def _reference_rows(inst: Instance, folder: Path, settings: RunSettings) -> None:
+    """Metrics of the source itself and of the intended shape: what 'no edit' and 'the answer' score."""
+    from apap_mi.outputs import atomic_write_bytes, atomic_write_json
+
+    entries = [("source", inst.source, inst.source.V)]
+    if inst.target is not None:
+        entries.append(("intended", inst.target, inst.target.V))
+    for key, mesh, V in entries:
+        out = folder / key
+        if (out / "metrics.json").is_file():
+            continue
+        out.mkdir(parents=True, exist_ok=True)
+        images = giqa_renders(mesh, inst.dim == "2d")
+        buf = io.BytesIO()
+        np.save(buf, (np.clip(images, 0, 1) * 255 + 0.5).astype(np.uint8))
+        atomic_write_bytes(out / "giqa.npy", buf.getvalue())
+        from apap_mi import metrics
+
+        m = {"method": key, "label": "Source (no edit)" if key == "source" else "Intended build(θ')"}
+        if key == "source":
+            m.update(evaluate(inst, V, settings.family_fit()))
+        else:  # another mesh: no handle error; the distance to the family of the answer itself
+            if inst.category is not None:
+                m.update(family_fit_of(mesh, inst, settings.family_fit()))
+            m["chamfer_to_intended"] = 0.0
+            if inst.dim == "2d":
+                m["iou_distance_to_intended"] = 0.0
+        atomic_write_json(out / "metrics.json", m)
+
+
+def run_task(task, method_keys: list[str], settings: RunSettings, root: str, progress: bool = False) -> dict:
+    """Every method not yet done on one task; errors are recorded per method, never stop the batch."""
+    root = Path(root)
+    folder = root / task.id
+    todo = [k for k in method_keys if not is_done(root, task.id, k)]
+    status = {"task": task.id, "ran": [], "failed": {}}
+    if not todo and (folder / "source" / "metrics.json").is_file():
+        return status
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        if (folder / "case.npz").is_file() and (folder / "case.json").is_file():
+            inst = load_instance(folder)
+        else:
+            inst = task.load()
+            save_instance(folder, inst)
+        _reference_rows(inst, folder, settings)
+    except Exception as exc:  # the edit itself cannot be built or read: every method fails with it
+        message = f"{type(exc).__name__}: {exc}"
+        for key in todo:
+            out = method_dir(root, task.id, key)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "error.txt").write_text(traceback.format_exc())
+            status["failed"][key] = message
+        return status
+    for key in todo:
+        out = method_dir(root, task.id, key)
+        try:
+            _run_method(inst, METHODS[key], settings, out, progress)
+            (out / "error.txt").unlink(missing_ok=True)
+            status["ran"].append(key)
+        except Exception as exc:  # keep going: the table reports the failure
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "error.txt").write_text(traceback.format_exc())
+            status["failed"][key] = f"{type(exc).__name__}: {exc}"
+    return status
+
+
+def _init_worker(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    import drjit as dr
+
+    dr.set_thread_count(threads)
+
+
+def run_batch(tasks: list, method_keys: list[str], settings: RunSettings, root: Path, jobs: int = 1,
+              progress: bool = False, log: Callable[[str], None] = print) -> list[dict]:
+    """Run every (task, method) not done yet under ``root``, ``jobs`` tasks at a time (process pool).
+
+    Completed runs (a ``metrics.json``) are kept, so an interrupted batch resumes; a method that failed
+    leaves ``error.txt`` and is tried again next time.
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import multiprocessing
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    from apap_mi.outputs import atomic_write_json
+
+    atomic_write_json(root / "settings.json", settings.describe())
+    pending = [t for t in tasks if not all(is_done(root, t.id, k) for k in method_keys)
+               or not (root / t.id / "source" / "metrics.json").is_file()]
+    log(f"[experiments] {len(tasks) - len(pending)} of {len(tasks)} edits already done in {root}")
+    statuses = []
+    t0 = time.perf_counter()
+    if jobs <= 1 or len(pending) <= 1:
+        for i, t in enumerate(pending):
+            statuses.append(run_task(t, method_keys, settings, str(root), progress))
+            log(_status_line(statuses[-1], i + 1, len(pending), t0))
+    else:
+        threads = max(1, (os.cpu_count() or 1) // jobs)
+        ctx = multiprocessing.get_context("spawn")  # Dr.Jit and torch threads do not survive a fork
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(threads,)) as pool:
+            futures = [pool.submit(run_task, t, method_keys, settings, str(root), False) for t in pending]
+            for i, f in enumerate(as_completed(futures)):
+                statuses.append(f.result())
+                log(_status_line(statuses[-1], i + 1, len(pending), t0))
+    return statuses
+
+
+def _status_line(status: dict, i: int, n: int, t0: float) -> str:
+    failed = "".join(f"; {k} FAILED ({v})" for k, v in status["failed"].items())
+    return f"[experiments] {i}/{n} {status['task']}: ran {', '.join(status['ran']) or 'nothing'}{failed} ({time.perf_counter() - t0:.0f} s)"
+
+
+# ----------------------------------------------------------------------------------------------
+# Collecting results, k-NN GIQA
+
+
+def load_rows(root: Path, tasks: list, keys: list[str]) -> list[dict]:
+    """One dict per (task, method) with the method's metrics.json, plus 'task', 'dim', 'category'."""
+    rows = []
+    for t in tasks:
+        meta_file = root / t.id / "case.json"
+        meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+        for k in keys:
+            d = root / t.id / k
+            row = {"task": t.id, "key": k, "dim": meta.get("dim"), "category": meta.get("category"),
+                   "object_name": meta.get("object_name")}
+            if (d / "metrics.json").is_file():
+                row.update(json.loads((d / "metrics.json").read_text()), status="ok")
+            elif (d / "error.txt").is_file():
+                row.update(status="failed", error=(d / "error.txt").read_text().strip().splitlines()[-1])
+            else:
+                row.update(status="missing")
+            rows.append(row)
+    return rows
+
+
+def family_reference_images(category: str, dim: str, n: int, resolution: int = GIQA_RESOLUTION) -> np.ndarray:
+    """(n, views, R, R, 3) renders of family samples with the reference seeds (exact builds, own unit box)."""
+    from apap_mi.synth import family
+    from apap_mi.synth.primitives import BuildError
+
+    if n > len(REFERENCE_SEEDS):
+        raise ValueError(f"at most {len(REFERENCE_SEEDS)} reference seeds, asked for {n}")
+    fam = family(category)
+    out = []
+    for seed in REFERENCE_SEEDS:
+        if len(out) == n:
+            break
+        assert seed not in TRAIN_SEEDS and seed < BENCHMARK_SEED_START
+        try:
+            mesh = fam.build(fam.sample(seed), remesh=False)
+        except BuildError:
+            continue
+        if dim == "2d":  # the side view as the 2D rig sees it, z flattened after the z-buffer is resolved
+            images = giqa_side_view(mesh, resolution)
+        else:
+            images = giqa_renders(mesh, planar=False, resolution=resolution)
+        out.append(images)
+    return np.stack(out)
+
+
+def giqa_side_view(mesh, resolution: int = GIQA_RESOLUTION) -> np.ndarray:
+    """(1, R, R, 3) unlit side view of a 3D mesh, scaled as a 2D mesh made from it (own unit square)."""
+    from apap_mi.synth.raster import render
+
+    V = np.asarray(mesh.V, dtype=np.float64).copy()
+    lo, hi = V[:, :2].min(axis=0), V[:, :2].max(axis=0)
+    V[:, :2] = (V[:, :2] - 0.5 * (lo + hi)) / float(np.max(hi - lo))
+    return render(mesh.with_vertices(V), resolution, shade=False)[None]
+
+
+def reference_features(category: str, dim: str, n: int, extractor, extractor_name: str, cache: Path) -> np.ndarray:
+    """(views, n, D) features of :func:`family_reference_images`, cached in ``cache``."""
+    path = cache / f"reference_{extractor_name}_{dim}_{category}_{n}_{GIQA_RESOLUTION}.npy"
+    if path.is_file():
+        return np.load(path)
+    images = family_reference_images(category, dim, n)
+    views = images.shape[1]
+    feats = np.stack([extractor(images[:, v]) for v in range(views)])
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npy")
+    np.save(tmp, feats)
+    tmp.replace(path)
+    return feats
+
+
+def image_folder_features(folder: Path, extractor, resolution: int = GIQA_RESOLUTION) -> np.ndarray:
+    """(1, n, D) features of every image in ``folder`` (a user's GIQA reference set), resized to R."""
+    from PIL import Image
+
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".webp"))
+    if not files:
+        raise SystemExit(f"error: no images in the reference folder {folder}")
+    images = []
+    for f in files:
+        im = Image.open(f)
+        if im.mode in ("RGBA", "LA"):  # composite transparent references over white, as our renders
+            bg = Image.new("RGBA", im.size, (255, 255, 255, 255))
+            im = Image.alpha_composite(bg, im.convert("RGBA"))
+        images.append(np.asarray(im.convert("RGB").resize((resolution, resolution), Image.BILINEAR), np.float32) / 255)
+    return extractor(np.stack(images))[None]
+
+
+def feature_extractor(path: str | None):
+    """(extractor, name): the documented default features, or a TorchScript network (e.g. InceptionV3 pool)."""
+    from apap_mi import metrics
+
+    if path is None:
+        return metrics.default_features, "hog"
+    net = metrics.TorchFeatures.from_torchscript(path)
+    return net, "ts" + hashlib.sha1(Path(path).read_bytes()).hexdigest()[:8]
+
+
+def add_giqa(rows: list[dict], root: Path, n_reference: int, extractor, extractor_name: str,
+             reference_dir: Path | None = None) -> dict:
+    """Fill row['giqa'] (mean over views of the k-NN GIQA score, k = 12) for every finished row.
+
+    The reference of a row is its category's family renders (reference seeds), or, with
+    ``reference_dir``, the images in ``reference_dir/<object_name>/`` (else ``reference_dir`` itself).
+    Returns a description of the references used.
+    """
+    from apap_mi.metrics import GIQA_K, knn_giqa
+
+    refs: dict[tuple, np.ndarray] = {}
+    used = {}
+    for row in rows:
+        if row.get("status") != "ok":
+            continue
+        if reference_dir is not None:
+            sub = reference_dir / str(row["object_name"])
+            folder = sub if sub.is_dir() else reference_dir
+            key = ("folder", str(folder))
+            if key not in refs:
+                refs[key] = image_folder_features(folder, extractor)
+                used[str(folder)] = int(refs[key].shape[1])
+        elif row.get("category"):
+            key = ("family", row["category"], row["dim"])
+            if key not in refs:
+                refs[key] = reference_features(row["category"], row["dim"], n_reference, extractor, extractor_name,
+                                               root / "_giqa_reference")
+                used[f"{row['category']} {row['dim']}"] = int(refs[key].shape[1])
+        else:
+            continue
+        ref = refs[key]
+        images = np.load(root / row["task"] / row["key"] / "giqa.npy").astype(np.float32) / 255.0
+        if len(ref) == 1 and len(images) > 1:
+            images = images[:1]  # a folder of single pictures: score the first (front) view
+        scores = [float(knn_giqa(extractor(images[v:v + 1]), ref[v], k=GIQA_K)[0]) for v in range(len(images))]
+        row["giqa"] = float(np.mean(scores))
+        row["giqa_views"] = scores
+    return used
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables
+
+
+@dataclass(frozen=True)
+class Column:
+    key: str
+    header: str
+    fmt: str = "{:.4f}"
+
+
+def summarise(rows: list[dict], keys: list[str], metrics: list[str]) -> list[dict]:
+    """Per method: the mean and standard error of each metric over the edits where it finished."""
+    out = []
+    for k in keys:
+        mine = [r for r in rows if r["key"] == k]
+        ok = [r for r in mine if r.get("status") == "ok"]
+        s = {"key": k, "label": ok[0]["label"] if ok else (METHODS[k].label if k in METHODS else k),
+             "n": len(ok), "failed": sum(r.get("status") == "failed" for r in mine),
+             "missing": sum(r.get("status") == "missing" for r in mine)}
+        for m in metrics:
+            vals = np.array([r[m] for r in ok if r.get(m) is not None and np.isfinite(r[m])], dtype=np.float64)
+            s[m] = float(vals.mean()) if len(vals) else None
+            s[m + "_sem"] = float(vals.std(ddof=1) / math.sqrt(len(vals))) if len(vals) > 1 else None
+        out.append(s)
+    return out
+
+
+def wins(rows: list[dict], ours: str, other: str, metric: str, higher_is_better: bool, tol: float = 0.0) -> dict:
+    """On how many edits ``ours`` beats / ties / loses to ``other`` on ``metric`` (both finished)."""
+    by = {}
+    for r in rows:
+        if r.get("status") == "ok" and r.get(metric) is not None:
+            by.setdefault(r["task"], {})[r["key"]] = r[metric]
+    better = worse = tie = 0
+    for vals in by.values():
+        if ours in vals and other in vals:
+            d = vals[ours] - vals[other]
+            d = d if higher_is_better else -d
+            if d > tol:
+                better += 1
+            elif d < -tol:
+                worse += 1
+            else:
+                tie += 1
+    return {"better": better, "tie": tie, "worse": worse, "n": better + tie + worse}
+
+
+def _cell(row: dict, col: Column) -> str:
+    v = row.get(col.key)
+    if v is None:
+        return "–"
+    if isinstance(v, (int, np.integer)) and col.fmt == "{}":
+        return str(v)
+    if isinstance(v, str):
+        return v
+    text = col.fmt.format(v)
+    sem = row.get(col.key + "_sem")
+    return f"{text} ± {col.fmt.format(sem)}" if sem is not None else text
+
+
+def markdown_table(rows: list[dict], columns: list[Column]) -> str:
+    head = "| " + " | ".join(c.header for c in columns) + " |"
+    rule = "|" + "|".join("---" for _ in columns) + "|"
+    body = ["| " + " | ".join(_cell(r, c) for c in columns) + " |" for r in rows]
+    return "\n".join([head, rule, *body])
+
+
+def write_csv(path: Path, rows: list[dict], columns: list[Column]) -> None:
+    import csv
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow([c.key for c in columns])
+    for r in rows:
+        w.writerow(["" if r.get(c.key) is None else r.get(c.key) for c in columns])
+    from apap_mi.outputs import atomic_write_bytes
+
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def write_report(stem: Path, title: str, sections: list[tuple[str, str]], data: dict,
+                 csv_rows: list[dict] | None = None, csv_columns: list[Column] | None = None) -> list[Path]:
+    """``stem.md`` (title + sections of Markdown), ``stem.json`` (data) and ``stem.csv`` (one table)."""
+    from apap_mi.outputs import atomic_write_bytes, atomic_write_json
+
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    md = [f"# {title}", ""]
+    for heading, text in sections:
+        if heading:
+            md += [f"## {heading}", ""]
+        md += [text.rstrip(), ""]
+    atomic_write_bytes(stem.with_suffix(".md"), "\n".join(md).encode())
+    atomic_write_json(stem.with_suffix(".json"), data)
+    written = [stem.with_suffix(".md"), stem.with_suffix(".json")]
+    if csv_rows is not None:
+        write_csv(stem.with_suffix(".csv"), csv_rows, csv_columns)
+        written.append(stem.with_suffix(".csv"))
+    return written
+
+
+def output_stem(out: Path, name: str, quick: bool) -> Path:
+    """``out/name``, or ``out/name_quick`` for a --quick run (so it never overwrites a full run's table)."""
+    return out / (name + ("_quick" if quick else ""))
+
+
+def machine() -> dict:
+    import torch
+
+    return {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "python": platform.python_version(), "torch": torch.__version__, "platform": platform.platform()}
+
+
+def settings_text(settings: RunSettings, quick: bool) -> str:
+    d = settings.describe()
+    fmt = lambda v, default: default if v is None else str(v)  # noqa: E731
+    return (f"prior `{d['prior']}` (weights {d['weights']}), M = {d['iters_first']}, "
+            f"N = {fmt(d['iters_second'], '700 (2D) / 1000 (3D)')}, LoRA steps = {fmt(d['lora_steps'], '60 (2D) / 200 (3D)')}, "
+            f"render resolution = {fmt(d['resolution'], 'prior preset')}, spp = {d['spp']}, seed = {d['seed']}; "
+            f"family fit {d['family_candidates']} samples + {d['family_evals']} Nelder-Mead evaluations per search"
+            + (" (--quick)" if quick else ""))
+
+
+# ----------------------------------------------------------------------------------------------
+# Figures
+
+
+def label_grid(cells: list[list[np.ndarray]], col_labels: list[str], row_labels: list[str] | None = None,
+               pad: int = 4) -> np.ndarray:
+    """Images (rows of equal-size (H, W, 3) arrays in [0, 1]) tiled with column and row labels."""
+    from PIL import Image, ImageDraw
+
+    h, w = cells[0][0].shape[:2]
+    top, left = 18, (150 if row_labels else 0)
+    ncol = max(len(r) for r in cells)
+    H = top + len(cells) * (h + pad)
+    W = left + ncol * (w + pad)
+    canvas = Image.new("RGB", (W, H), (255, 255, 255))
+    draw = ImageDraw.Draw(canvas)
+    for j, name in enumerate(col_labels):
+        draw.text((left + j * (w + pad) + 3, 3), name, fill=(0, 0, 0))
+    for i, row in enumerate(cells):
+        y = top + i * (h + pad)
+        if row_labels:
+            for k, line in enumerate(row_labels[i].split("\n")):
+                draw.text((3, y + 4 + 12 * k), line, fill=(0, 0, 0))
+        for j, img in enumerate(row):
+            canvas.paste(Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)), (left + j * (w + pad), y))
+    return np.asarray(canvas, dtype=np.float32) / 255.0
+
+
+def save_png(path: Path, image: np.ndarray) -> Path:
+    from apap_mi.outputs import atomic_write_bytes, png_bytes
+
+    atomic_write_bytes(path, png_bytes(image))
+    return path
+
+
+FIGURE_VIEW_2D = (0.0, 0.0, 1.3)
+"""Camera of 2D figure cells: the 2D rig's, stepped back so handles at the border and grown shapes stay in view."""
+FIGURE_VIEW_3D = (1.05, 0.75, 1.25)
+"""Camera of 3D figure cells: front-right and above, so depth edits show too."""
+
+
+def figure_renderer(mesh, planar: bool, resolution: int):
+    """The renderer of figure cells: unlit front view in 2D, shaded oblique view in 3D."""
+    from apap_mi.render import Renderer
+
+    return Renderer(mesh, views=[FIGURE_VIEW_2D if planar else FIGURE_VIEW_3D], resolution=resolution, spp=8,
+                    look="unlit" if planar else "shaded")
+
+
+def comparison_row(inst: Instance, results: list[np.ndarray | None], resolution: int, with_target: bool = True,
+                   markers: bool = True) -> list[np.ndarray]:
+    """Pictures of the source (handles at their start) and each result (handles moved), plus the intended shape.
+
+    2D: the unlit front view of the 2D rig; 3D: one shaded view from :data:`FIGURE_VIEW_3D`. Markers as
+    the paper's figures: handle red, anchor green, edit as a grey arrow. A missing result is a grey cell.
+    """
+    import torch
+
+    from apap_mi.render import annotate
+
+    planar = inst.dim == "2d"
+    R = figure_renderer(inst.source, planar, resolution)
+    hid, T_h, aid = inst.edit.handle_ids, inst.edit.handle_targets, inst.edit.anchor_ids
+
+    def picture(renderer, V):
+        with torch.no_grad():
+            rgb, _ = renderer(torch.as_tensor(V, dtype=torch.float32), view=0, seed=0, background=(1.0, 1.0, 1.0),
+                              need_mask=False)
+        return rgb.numpy()
+
+    cells = []
+    for V in [inst.source.V] + list(results):
+        if V is None:
+            cells.append(np.full((resolution, resolution, 3), 0.85, np.float32))
+            continue
+        img = picture(R, V)
+        if markers:
+            img = annotate(img, R, 0, V[hid], T_h, V[aid])
+        cells.append(img)
+    if with_target and inst.target is not None:
+        Rt = figure_renderer(inst.target, planar, resolution)
+        cells.append(picture(Rt, inst.target.V))
+    return cells
+
+
+def load_result(root: Path, task_id: str, key: str) -> np.ndarray | None:
+    f = root / task_id / key / "result.npz"
+    if not f.is_file():
+        return None
+    with np.load(f) as z:
+        return z["V"]
+
+
+def write_study_items(root: Path, tasks: list, out: Path, resolution: int = 256, ours: str = "ours",
+                      baseline: str = "arap") -> int:
+    """Folders for ``experiments/user_study.py``: source.png, apap.png, arap.png and markers.json per edit."""
+    import torch
+
+    from apap_mi.outputs import atomic_write_json
+
+    n = 0
+    for t in tasks:
+        V_ours, V_base = load_result(root, t.id, ours), load_result(root, t.id, baseline)
+        if V_ours is None or V_base is None:
+            continue
+        inst = load_instance(root / t.id)
+        R = figure_renderer(inst.source, inst.dim == "2d", resolution)
+        d = out / t.id
+        d.mkdir(parents=True, exist_ok=True)
+        for name, V in (("source", inst.source.V), ("apap", V_ours), ("arap", V_base)):
+            with torch.no_grad():
+                rgb, _ = R(torch.as_tensor(V, dtype=torch.float32), view=0, seed=0, background=(1.0, 1.0, 1.0),
+                           need_mask=False)
+            save_png(d / f"{name}.png", rgb.numpy())
+        e = inst.edit
+        atomic_write_json(d / "markers.json", {
+            "handle": R.project(inst.source.V[e.handle_ids], 0).tolist(),
+            "target": R.project(e.handle_targets, 0).tolist(),
+            "anchor": R.project(inst.source.V[e.anchor_ids], 0).tolist()})
+        n += 1
+    return n

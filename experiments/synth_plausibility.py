@@ -1,0 +1,171 @@
+"""Does the embedded prior make deformations more plausible? APAP vs L_h only vs ARAP on APAP-Synth edits.
+
+APAP-Synth edits have a known plausible answer build(θ'), so plausibility is measured, not guessed:
+
+- handle error: mean distance of the handles to their targets (normalised units);
+- distance to the intended shape build(θ'): 1 - silhouette IoU (2D) and symmetric Chamfer (2D and 3D);
+- distance to the family: the same, minimised over the family's parameters (is it still a table at all);
+- k-NN GIQA (k = 12) against renders of family samples drawn with the reference seeds.
+
+    python experiments/synth_plausibility.py                 # 12 2D + 12 3D edits, embedded prior
+    python experiments/synth_plausibility.py --quick         # 1 + 1 edits, reduced iterations
+    python experiments/synth_plausibility.py --edits-2d 12 --edits-3d 12 --iters-second 300 --jobs 2
+
+Writes ``synth_plausibility.{md,csv,json}`` and ``synth_plausibility_{2d,3d}.png`` into ``--out``: per
+dimension a table of means, and per metric on how many edits APAP beats each other method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments import common  # noqa: E402
+from experiments.common import Column  # noqa: E402
+
+METHOD_KEYS = ["ours", "lh_only", "arap"]
+QUICK = {"edits_2d": 1, "edits_3d": 1, "iters_first": 60, "iters_second": 40, "lora_steps": 10,
+         "family_candidates": 6, "family_evals": 15, "n_reference": 48}
+FULL = {"edits_2d": 12, "edits_3d": 12}
+N_REFERENCE = 200
+METRICS = {  # key -> (header, higher is better)
+    "handle_error": ("handle err. ↓", False),
+    "iou_distance_to_intended": ("1−IoU to intended ↓", False),
+    "chamfer_to_intended": ("Chamfer to intended ↓", False),
+    "family_distance": ("dist. to family ↓", False),
+    "giqa": ("k-NN GIQA ↑", True),
+}
+TIE = 1e-6
+"""Differences below this count as ties in the per-edit comparison."""
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--edits-2d", type=int, help=f"2D edits (default {FULL['edits_2d']}; --quick {QUICK['edits_2d']})")
+    p.add_argument("--edits-3d", type=int, help=f"3D edits (default {FULL['edits_3d']}; --quick {QUICK['edits_3d']})")
+    p.add_argument("--categories", nargs="+", help="APAP-Synth categories (default: all)")
+    p.add_argument("--n-reference", type=int, help=f"family renders per category for GIQA (default {N_REFERENCE})")
+    p.add_argument("--features", help="TorchScript feature network for GIQA (default: HOG + colour layout)")
+    p.add_argument("--planar-vertices", type=int, default=3000, help="vertices of the 2D meshes (default 3000)")
+    p.add_argument("--out", type=Path, default=common.RESULTS, help="where the tables and figures go")
+    p.add_argument("--figure-edits", type=int, default=12, help="edits per figure (default 12)")
+    common.add_settings_arguments(p, QUICK)
+    return p.parse_args(argv)
+
+
+def count(args, name: str) -> int:
+    value = getattr(args, name)
+    if value is None:
+        value = QUICK[name] if args.quick else FULL[name]
+    return value
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    settings = common.settings_from_args(args, QUICK)
+    tasks = {"2d": common.synth_tasks("2d", count(args, "edits_2d"), args.categories, planar_vertices=args.planar_vertices),
+             "3d": common.synth_tasks("3d", count(args, "edits_3d"), args.categories)}
+    root = args.runs / settings.tag()
+    stem = common.output_stem(args.out, "synth_plausibility", args.quick)
+    all_tasks = tasks["2d"] + tasks["3d"]
+    statuses = common.run_batch(all_tasks, METHOD_KEYS, settings, root, jobs=args.jobs, progress=args.progress)
+    keys = ["source", *METHOD_KEYS, "intended"]
+    extractor, ext_name = common.feature_extractor(args.features)
+    n_ref = args.n_reference or (QUICK["n_reference"] if args.quick else N_REFERENCE)
+
+    sections, data = [], {"settings": settings.describe(), "quick": args.quick, "machine": common.machine(),
+                          "features": ext_name, "runs": str(root), "statuses": statuses, "dims": {}}
+    csv_rows = []
+    columns_of = {}
+    for dim, dim_tasks in tasks.items():
+        if not dim_tasks:
+            continue
+        rows = common.load_rows(root, dim_tasks, keys)
+        refs = common.add_giqa(rows, root, n_ref, extractor, ext_name)
+        metric_keys = [m for m in METRICS if not (dim == "3d" and m == "iou_distance_to_intended")] + ["wall_seconds"]
+        summary = common.summarise(rows, keys, metric_keys)
+        columns = [Column("label", "Method", "{}"), Column("n", "edits", "{}")]
+        columns += [Column(m, METRICS[m][0], "{:.3f}" if m == "giqa" else "{:.4f}") for m in metric_keys if m in METRICS]
+        columns += [Column("wall_seconds", "s / edit", "{:.0f}")]
+        columns_of[dim] = columns
+        win_rows = []
+        for other in ("lh_only", "arap"):
+            for m in metric_keys:
+                if m not in METRICS:
+                    continue
+                w = common.wins(rows, "ours", other, m, METRICS[m][1], tol=TIE)
+                win_rows.append({"vs": common.METHODS[other].label, "metric": METRICS[m][0], **w})
+        win_cols = [Column("vs", "Ours vs", "{}"), Column("metric", "metric", "{}"), Column("better", "Ours better", "{}"),
+                    Column("tie", "tie", "{}"), Column("worse", "Ours worse", "{}"), Column("n", "edits", "{}")]
+        per_edit = per_edit_table(rows, dim, metric_keys)
+        figure = draw_figure(root, dim_tasks[: args.figure_edits], stem.with_name(f"{stem.name}_{dim}.png"))
+        sections += [(f"{dim.upper()}: {len(dim_tasks)} edits", common.markdown_table(summary, columns)),
+                     (f"{dim.upper()}: APAP against each method, per edit", common.markdown_table(win_rows, win_cols)),
+                     (f"{dim.upper()}: per edit", per_edit)]
+        if figure is not None:
+            sections.append(("", f"![{dim} edits]({figure.name}): columns source, "
+                             + ", ".join(common.METHODS[k].label for k in METHOD_KEYS) + ", intended shape."))
+        failures = [f"- {r['task']} / {r['key']}: {r.get('error')}" for r in rows if r.get("status") == "failed"]
+        if failures:
+            sections.append((f"{dim.upper()}: failed runs", "\n".join(failures)))
+        data["dims"][dim] = {"summary": summary, "wins": win_rows, "rows": rows, "references": refs,
+                             "tasks": [t.id for t in dim_tasks]}
+        csv_rows += [{**s, "dim": dim} for s in summary]
+
+    notes = "\n".join([
+        f"- Inputs: APAP-Synth edits with benchmark seeds from {common.BENCHMARK_SEED_START}, categories in turn.",
+        f"- Settings: {common.settings_text(settings, args.quick)}.",
+        "- 'Source (no edit)' and 'Intended build(θ')' are reference rows: what doing nothing and the known answer score.",
+        "- Distances in the source's normalised units (Chamfer) or as 1 − IoU of silhouettes; the distance to the family "
+        "compares shapes in their own unit box, the best of bounded searches started from θ and θ'.",
+        f"- k-NN GIQA: k = 12, features `{ext_name}`, {n_ref} family renders per category (reference seeds "
+        f"{common.REFERENCE_SEEDS.start}+), mean over the views of each shape; mean over edits ± standard error.",
+        f"- Machine: {common.machine()['processor']}, {common.machine()['cpus']} CPUs, torch {common.machine()['torch']}.",
+    ])
+    sections.insert(0, ("Setup", notes))
+    csv_cols = [Column("dim", "dim", "{}")] + [c for c in columns_of.get("2d", columns_of.get("3d", []))]
+    written = common.write_report(stem, "APAP-Synth plausibility: APAP vs L_h only vs ARAP",
+                                  sections, data, csv_rows, csv_cols)
+    print("\n\n".join(text for _, text in sections[1:4]))
+    print("[experiments] wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def per_edit_table(rows: list[dict], dim: str, metric_keys: list[str]) -> str:
+    """One line per edit: the metric that decides 'more plausible' for each method side by side."""
+    shown = [m for m in ("handle_error", "iou_distance_to_intended" if dim == "2d" else "chamfer_to_intended",
+                         "family_distance", "giqa") if m in metric_keys]
+    by: dict[str, dict] = {}
+    for r in rows:
+        by.setdefault(r["task"], {})[r["key"]] = r
+    head = ["edit"] + [f"{METRICS[m][0]} ({k})" for m in shown for k in METHOD_KEYS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for task, d in by.items():
+        cells = [task]
+        for m in shown:
+            for k in METHOD_KEYS:
+                v = d.get(k, {}).get(m)
+                cells.append("–" if v is None else (f"{v:.2f}" if m == "giqa" else f"{v:.4f}"))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def draw_figure(root: Path, tasks: list, path: Path, resolution: int = 160) -> Path | None:
+    cells, labels = [], []
+    for t in tasks:
+        if not (root / t.id / "case.npz").is_file():
+            continue
+        inst = common.load_instance(root / t.id)
+        cells.append(common.comparison_row(inst, [common.load_result(root, t.id, k) for k in METHOD_KEYS], resolution))
+        labels.append(t.id.replace("_", "\n", 2))
+    if not cells:
+        return None
+    cols = ["source"] + [common.METHODS[k].label for k in METHOD_KEYS] + ["intended build(theta')"]
+    return common.save_png(path, common.label_grid(cells, cols, labels))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""The paper's Table 1 (2D mesh editing, k-NN GIQA, k = 12): ARAP and Alg. 1 with its FirstStage variants.
+
+Rows that run without outside services: ARAP, Ours (L_h only), Ours (ARAP init.), Ours (Poisson init.),
+Ours. DragDiffusion needs its own model and is listed as not run. Beside k-NN GIQA the table gives the
+APAP-Synth plausibility metrics (handle error, distance to the intended shape build(θ'), distance to
+the family), and two reference rows: the unedited source and the intended shape itself.
+
+    python experiments/table1_giqa.py                      # APAP-Synth 2D, embedded prior (27 edits)
+    python experiments/table1_giqa.py --quick              # 2 edits, reduced iterations: a few minutes
+    python experiments/table1_giqa.py --bench data/apap_2d --prior sd --model PATH --reference REF_DIR
+
+APAP-Synth edits use the benchmark seeds (20000 + k, categories in turn). k-NN GIQA scores the result's
+canonical render (own unit square, white background) against renders of family samples drawn with the
+reference seeds; with ``--bench``, against the images in ``--reference`` (``REF/<object_name>/*.png``,
+the paper's SDXL reference set) or, for folders written by ``apap-mi synth``, the family renders.
+Features: HOG + colour layout (``apap_mi.metrics.default_features``) unless ``--features`` names a
+TorchScript network (e.g. InceptionV3's pool layer, the paper's). Writes ``table1_giqa.{md,csv,json}``
+and ``table1_giqa.png`` into ``--out``, and user-study folders (ARAP vs Ours) beside the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments import common  # noqa: E402
+from experiments.common import Column  # noqa: E402
+
+METHOD_KEYS = ["arap", "lh_only", "arap_init", "poisson_init", "ours"]
+PAPER_GIQA = {"arap": 4.753, "dragdiffusion": 4.545, "lh_only": 4.797, "arap_init": 4.740, "poisson_init": 4.316,
+              "ours": 4.887}
+"""Table 1 of the paper (x 10^-2; APAP-Bench 2D, SD 2.1 prior, InceptionV3 features)."""
+QUICK = {"edits": 2, "iters_first": 60, "iters_second": 60, "lora_steps": 10,
+         "family_candidates": 6, "family_evals": 15, "n_reference": 48}
+FULL_EDITS = 27
+N_REFERENCE = 200
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--edits", type=int, help=f"APAP-Synth 2D edits (default {FULL_EDITS}; --quick {QUICK['edits']})")
+    p.add_argument("--categories", nargs="+", help="APAP-Synth categories (default: all)")
+    p.add_argument("--bench", type=Path, help="an APAP-Bench 2D folder (official layout) instead of APAP-Synth")
+    p.add_argument("--lora-root", type=Path, help="APAP-Bench LoRA folders (listed in the runs' cases; Alg. 1 "
+                   "trains its own LoRA per edit)")
+    p.add_argument("--reference", type=Path, help="GIQA reference images: REF/<object_name>/*.png or REF/*.png")
+    p.add_argument("--n-reference", type=int, help=f"family renders per category for GIQA (default {N_REFERENCE})")
+    p.add_argument("--features", help="TorchScript feature network for GIQA (default: HOG + colour layout)")
+    p.add_argument("--planar-vertices", type=int, default=3000, help="vertices of APAP-Synth 2D meshes (default 3000)")
+    p.add_argument("--out", type=Path, default=common.RESULTS, help="where the table and figure go")
+    p.add_argument("--figure-edits", type=int, default=8, help="edits shown in the figure (default 8)")
+    common.add_settings_arguments(p, QUICK)
+    return p.parse_args(argv)
+
+
+def tasks_from_args(args) -> list:
+    if args.bench is not None:
+        return common.bench_tasks(args.bench, args.lora_root, limit=args.edits)
+    n = args.edits or (QUICK["edits"] if args.quick else FULL_EDITS)
+    return common.synth_tasks("2d", n, args.categories, planar_vertices=args.planar_vertices)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    settings = common.settings_from_args(args, QUICK)
+    tasks = tasks_from_args(args)
+    root = args.runs / settings.tag()
+    statuses = common.run_batch(tasks, METHOD_KEYS, settings, root, jobs=args.jobs, progress=args.progress)
+    keys = ["source", *METHOD_KEYS, "intended"]
+    rows = common.load_rows(root, tasks, keys)
+    extractor, ext_name = common.feature_extractor(args.features)
+    n_ref = args.n_reference or (QUICK["n_reference"] if args.quick else N_REFERENCE)
+    refs = common.add_giqa(rows, root, n_ref, extractor, ext_name, args.reference)
+    metric_keys = ["giqa", "handle_error", "iou_distance_to_intended", "chamfer_to_intended", "family_distance",
+                   "wall_seconds"]
+    summary = common.summarise(rows, keys, metric_keys)
+    for s in summary:
+        s["paper_giqa"] = PAPER_GIQA.get(s["key"])
+    summary.insert(1, {"key": "dragdiffusion", "label": "DragDiffusion", "n": 0, "paper_giqa": PAPER_GIQA["dragdiffusion"],
+                       "giqa": "not run (needs its own model)"})
+    columns = [Column("label", "Method", "{}"), Column("n", "edits", "{}"), Column("giqa", "k-NN GIQA ↑ (ours)", "{:.3f}"),
+               Column("paper_giqa", "paper (×10⁻²)", "{:.3f}"), Column("handle_error", "handle err. ↓"),
+               Column("iou_distance_to_intended", "1−IoU to intended ↓"),
+               Column("chamfer_to_intended", "Chamfer to intended ↓"),
+               Column("family_distance", "dist. to family ↓"), Column("wall_seconds", "s / edit", "{:.0f}")]
+    win_rows = []
+    for other in ["arap", "lh_only", "arap_init", "poisson_init"]:
+        for m, higher in (("giqa", True), ("iou_distance_to_intended", False), ("family_distance", False)):
+            w = common.wins(rows, "ours", other, m, higher)
+            win_rows.append({"label": f"Ours vs {common.METHODS[other].label}", "metric": m, **w})
+    win_cols = [Column("label", "comparison", "{}"), Column("metric", "metric", "{}"), Column("better", "Ours better", "{}"),
+                Column("tie", "tie", "{}"), Column("worse", "Ours worse", "{}"), Column("n", "edits", "{}")]
+
+    figure = None
+    stem = common.output_stem(args.out, "table1_giqa", args.quick)
+    if args.figure_edits > 0:
+        figure = draw_figure(root, tasks[: args.figure_edits], stem.with_suffix(".png"))
+    study = root / "study_2d"
+    n_study = common.write_study_items(root, tasks, study)
+    inputs = (f"APAP-Bench folder `{args.bench}`" if args.bench else
+              f"{len(tasks)} APAP-Synth 2D edits (benchmark seeds from {common.BENCHMARK_SEED_START})")
+    notes = "\n".join([
+        f"- Inputs: {inputs}.",
+        f"- Settings: {common.settings_text(settings, args.quick)}.",
+        f"- k-NN GIQA: k = 12, features `{ext_name}`; references: "
+        + ", ".join(f"{k} ({v} images)" for k, v in refs.items()) + ". Mean over edits ± standard error.",
+        "- The paper's column is APAP-Bench 2D with Stable Diffusion 2.1 and InceptionV3 features; our scores use "
+        "other features and references, so only the order of rows can be compared, not the values.",
+        "- Handle error in normalised units; 1−IoU and Chamfer against build(θ') in the source's frame; distance to "
+        "the family: 1−IoU to the closest family member (both in their own unit square).",
+        f"- Machine: {common.machine()['processor']}, {common.machine()['cpus']} CPUs, torch {common.machine()['torch']}.",
+        f"- User-study folders (ARAP vs Ours) for `experiments/user_study.py`: `{study}` ({n_study} edits).",
+    ])
+    failures = [f"- {r['task']} / {r['key']}: {r.get('error')}" for r in rows if r.get("status") == "failed"]
+    sections = [("", common.markdown_table(summary, columns)), ("Notes", notes),
+                ("Ours against each row, per edit", common.markdown_table(win_rows, win_cols))]
+    if failures:
+        sections.append(("Failed runs", "\n".join(failures)))
+    if figure is not None:
+        sections.append(("Figure", f"![Table 1 edits]({figure.name}): columns source, "
+                         + ", ".join(common.METHODS[k].label for k in METHOD_KEYS) + ", intended shape."))
+    data = {"summary": summary, "wins": win_rows, "rows": rows, "settings": settings.describe(), "quick": args.quick,
+            "inputs": inputs, "references": refs, "features": ext_name, "machine": common.machine(),
+            "paper": PAPER_GIQA, "runs": str(root), "statuses": statuses}
+    written = common.write_report(stem, "Table 1: 2D mesh editing, k-NN GIQA", sections, data,
+                                  summary, columns)
+    print(common.markdown_table(summary, columns))
+    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure else [])))
+    return 0
+
+
+def draw_figure(root: Path, tasks: list, path: Path, resolution: int = 160) -> Path | None:
+    cells, labels = [], []
+    for t in tasks:
+        if not (root / t.id / "case.npz").is_file():
+            continue
+        inst = common.load_instance(root / t.id)
+        cells.append(common.comparison_row(inst, [common.load_result(root, t.id, k) for k in METHOD_KEYS], resolution))
+        labels.append(t.id.replace("_", "\n", 2))
+    if not cells:
+        return None
+    cols = ["source"] + [common.METHODS[k].label for k in METHOD_KEYS] + ["intended build(theta')"]
+    return common.save_png(path, common.label_grid(cells, cols, labels))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,284 @@
+"""The experiment scripts end to end on tiny sizes, and the shared batch runner, metrics and tables.
+
+The scripts run through their ``main(argv)`` with ``--quick`` plus smaller overrides (a few iterations,
+400-vertex 2D meshes, 32 px renders) and an untrained embedded prior of the shipped architecture's
+kind saved to a folder (``--model``), so the SDS path, LoRA and every output file are exercised; the
+numbers themselves mean nothing here. Runs share one folder, as the scripts share runs with equal
+settings, so later scripts reuse earlier runs (and test that reuse).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from experiments import common  # noqa: E402
+
+TINY = ["--iters-first", "4", "--iters-second", "2", "--lora-steps", "1", "--resolution", "32", "--spp", "1",
+        "--n-reference", "12", "--family-candidates", "3", "--family-evals", "5"]
+"""Overrides of --quick that keep each Alg. 1 run to a second or two."""
+
+
+def script(name: str):
+    """The experiment script ``experiments/<name>.py`` as a module (its main(argv) is the command)."""
+    spec = importlib.util.spec_from_file_location(f"exp_{name}", REPO / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def prior_dir(tmp_path_factory):
+    """An untrained embedded prior over every APAP-Synth category, small enough for tests, as a weights folder."""
+    from apap_mi.prior.tiny import TinyPrior, TinyPriorConfig
+    from apap_mi.synth import CATEGORIES
+
+    d = tmp_path_factory.mktemp("tiny_prior")
+    cfg = TinyPriorConfig(categories=CATEGORIES, image_size=16, block_out_channels=(8, 16), norm_num_groups=4,
+                          attention_head_dim=8)
+    TinyPrior.from_config(cfg, seed=0).save(d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory, prior_dir):
+    """Run and output folders shared by the script tests, and the flags every script gets."""
+    runs, out = tmp_path_factory.mktemp("runs"), tmp_path_factory.mktemp("results")
+    flags = ["--quick", "--prior", "tiny", "--model", str(prior_dir), "--runs", str(runs), "--out", str(out), *TINY]
+    return runs, out, flags
+
+
+# ----------------------------------------------------------------------------------------------
+# Shared pieces
+
+
+def test_synth_tasks_use_benchmark_seeds_and_extend_each_other():
+    from apap_mi.synth import edit_names, family
+
+    short, long = common.synth_tasks("2d", 4), common.synth_tasks("2d", 11)
+    assert long[:4] == short  # a longer benchmark extends a shorter one
+    assert len({t.id for t in long}) == 11
+    assert len({t.category for t in long}) >= 9  # categories in turn
+    for t in long:
+        assert t.seed >= common.BENCHMARK_SEED_START
+        fam = family(t.category)
+        assert t.edit_name in edit_names(fam, fam.sample(t.seed), "2d")
+    with pytest.raises(ValueError, match="benchmark seeds"):
+        common.synth_tasks("3d", 1, first_seed=common.REFERENCE_SEEDS.start)
+    # GIQA references, prior training and the benchmark never share a seed
+    assert set(common.REFERENCE_SEEDS).isdisjoint(common.TRAIN_SEEDS)
+    assert max(common.REFERENCE_SEEDS) < common.BENCHMARK_SEED_START
+
+
+def test_summary_wins_and_tables(tmp_path):
+    rows = [{"task": f"e{i}", "key": k, "status": "ok", "label": k, "m": v}
+            for i, (a, b) in enumerate([(1.0, 2.0), (3.0, 3.0), (5.0, 4.0), (2.0, 6.0)])
+            for k, v in (("ours", a), ("arap", b))]
+    rows.append({"task": "e4", "key": "ours", "status": "failed", "error": "boom"})
+    s = {r["key"]: r for r in common.summarise(rows, ["ours", "arap"], ["m"])}
+    vals = np.array([1.0, 3.0, 5.0, 2.0])
+    assert s["ours"]["n"] == 4 and s["ours"]["failed"] == 1
+    assert s["ours"]["m"] == pytest.approx(vals.mean())
+    assert s["ours"]["m_sem"] == pytest.approx(vals.std(ddof=1) / 2.0)
+    assert common.wins(rows, "ours", "arap", "m", higher_is_better=False) == {"better": 2, "tie": 1, "worse": 1, "n": 4}
+    assert common.wins(rows, "ours", "arap", "m", higher_is_better=True) == {"better": 1, "tie": 1, "worse": 2, "n": 4}
+    cols = [common.Column("label", "Method", "{}"), common.Column("m", "metric", "{:.2f}")]
+    summary = list(s.values())
+    written = common.write_report(tmp_path / "t", "T", [("", common.markdown_table(summary, cols))], {"s": summary},
+                                  summary, cols)
+    md = (tmp_path / "t.md").read_text()
+    assert "| ours | 2.75 ± 0.85 |" in md and md.startswith("# T")
+    assert json.loads((tmp_path / "t.json").read_text())["s"][1]["m"] == pytest.approx(3.75)
+    assert (tmp_path / "t.csv").read_text().splitlines()[0] == "label,m" and len(written) == 3
+
+
+def test_settings_tag_follows_settings_and_weights(prior_dir, tmp_path):
+    import shutil
+
+    a = common.RunSettings(prior="tiny", model=str(prior_dir), iters_first=4)
+    assert a.tag() == common.RunSettings(prior="tiny", model=str(prior_dir), iters_first=4).tag()
+    assert a.tag() != common.RunSettings(prior="tiny", model=str(prior_dir), iters_first=5).tag()
+    other = tmp_path / "other"
+    shutil.copytree(prior_dir, other)
+    assert common.RunSettings(prior="tiny", model=str(other), iters_first=4).tag() == a.tag()  # same weights
+    weights = other / "unet.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-1] + b"\x00")
+    assert common.RunSettings(prior="tiny", model=str(other), iters_first=4).tag() != a.tag()  # retrained prior
+    with pytest.raises(SystemExit, match="no embedded prior weights"):
+        common.RunSettings(prior="tiny", model=str(tmp_path)).tag()
+
+
+def test_reference_side_view_looks_like_the_2d_mesh_it_scores():
+    """The GIQA references of 2D edits (side views of exact builds) match the renders of the 2D meshes."""
+    from apap_mi.synth import family
+
+    task = common.synth_tasks("2d", 1, ["chair"], planar_vertices=600)[0]
+    inst = task.load()
+    fam = family(task.category)
+    ref = common.giqa_side_view(fam.build(fam.sample(task.seed), remesh=False))[0]
+    mine = common.giqa_renders(inst.source, planar=True)[0]
+    assert np.abs(ref - mine).mean() < 0.03  # outline pixels differ, the picture is the same
+    other = common.giqa_side_view(fam.build(fam.sample(task.seed + 1), remesh=False))[0]
+    assert np.abs(other - mine).mean() > 2 * np.abs(ref - mine).mean()  # and another chair does differ
+
+
+def test_batch_resumes_keeps_finished_runs_and_records_failures(tmp_path):
+    task = common.synth_tasks("2d", 1, ["stool"], planar_vertices=400)[0]
+    settings = common.RunSettings(prior="none", iters_first=30, family_candidates=3, family_evals=5)
+    root = tmp_path / settings.tag()
+    bad_mesh = tmp_path / "bad.obj"
+    from conftest import grid_mesh
+    from apap_mi.geometry import save_obj
+
+    save_obj(grid_mesh(3), bad_mesh)
+    bad_edit = tmp_path / "bad.json"
+    bad_edit.write_text(json.dumps({"handles": [{"position": [0, 0, 0], "target": [0, 1, 0]}], "anchors": []}))
+    bad = common.FileTask(str(bad_mesh), str(bad_edit))
+    keys = ["arap", "lh_only"]
+    common.run_batch([task, bad], keys, settings, root, log=lambda s: None)
+    m = {k: json.loads((root / task.id / k / "metrics.json").read_text()) for k in keys}
+    inst = common.load_instance(root / task.id)
+    for k in keys:  # the stored metric is that of the stored result
+        V = common.load_result(root, task.id, k)
+        from apap_mi.metrics import handle_error
+
+        assert m[k]["handle_error"] == pytest.approx(handle_error(V, inst.edit.handle_ids, inst.edit.handle_targets))
+        assert not (root / task.id / k / "state.pt").exists()
+    assert m["arap"]["handle_error"] < 1e-6  # hard constraints
+    assert m["lh_only"]["handle_error"] < json.loads((root / task.id / "source" / "metrics.json").read_text())["handle_error"]
+    rows = common.load_rows(root, [task, bad], keys)
+    assert [r["status"] for r in rows] == ["ok", "ok", "failed", "failed"]
+    assert "anchor" in rows[2]["error"].lower()
+
+    before = (root / task.id / "arap" / "metrics.json").stat().st_mtime_ns
+    (root / task.id / "lh_only" / "metrics.json").unlink()  # as if interrupted during lh_only
+    statuses = common.run_batch([task], keys, settings, root, log=lambda s: None)
+    assert statuses[0]["ran"] == ["lh_only"]
+    assert (root / task.id / "arap" / "metrics.json").stat().st_mtime_ns == before
+    again = json.loads((root / task.id / "lh_only" / "metrics.json").read_text())
+    assert again["handle_error"] == pytest.approx(m["lh_only"]["handle_error"], rel=1e-9)  # seeded: same result
+    assert common.run_batch([task], keys, settings, root, log=lambda s: None) == []  # nothing left to do
+
+
+# ----------------------------------------------------------------------------------------------
+# The scripts
+
+
+def _summary(path: Path) -> dict:
+    return {s["key"]: s for s in json.loads(path.read_text())["summary"]}
+
+
+def test_table1_quick_and_user_study_folders(shared):
+    runs, out, flags = shared
+    assert script("table1_giqa").main([*flags, "--edits", "1", "--planar-vertices", "400", "--figure-edits", "1"]) == 0
+    s = _summary(out / "table1_giqa_quick.json")
+    for k in ("arap", "lh_only", "arap_init", "poisson_init", "ours", "source", "intended"):
+        assert s[k]["n"] == 1 and s[k]["giqa"] > 0, k
+    assert s["dragdiffusion"]["n"] == 0 and s["ours"]["paper_giqa"] == 4.887
+    assert s["arap"]["handle_error"] < 1e-6 < s["source"]["handle_error"]
+    md = (out / "table1_giqa_quick.md").read_text()
+    assert "DragDiffusion" in md and "not run" in md and "Ours (Poisson init.)" in md
+    from PIL import Image
+
+    assert Image.open(out / "table1_giqa_quick.png").size[0] > 7 * 160  # 7 columns of 160 px
+    # the ARAP vs Ours folders build a questionnaire with experiments/user_study.py
+    study = next(runs.glob("*/study_2d"))
+    assert sorted(p.name for p in next(study.iterdir()).iterdir()) == ["apap.png", "arap.png", "markers.json", "source.png"]
+    assert script("user_study").main([str(study), "--out", str(out / "study"), "--per-form", "1", "--vigilance", "0"]) == 0
+    assert (out / "study" / "form_00.html").is_file()
+
+
+def test_table1_on_an_apap_bench_tree(shared, tmp_path):
+    """--bench reads the official layout (mesh, metadata, keypoints) and scores GIQA against --reference images."""
+    from apap_mi.edit import write_keypoints
+    from apap_mi.geometry import save_obj
+    from PIL import Image
+
+    runs, out, flags = shared
+    built = sorted(runs.glob("*/2d_*/case.npz"))  # an edit the table test built, else a new one
+    inst = common.load_instance(built[0].parent) if built else \
+        common.synth_tasks("2d", 1, ["bottle"], planar_vertices=400)[0].load()
+    obj = tmp_path / "apap_2d" / "processed" / "a_object_0000"
+    obj.mkdir(parents=True)
+    plain = inst.source.with_vertices(inst.source.V)
+    plain.colors = None  # as official APAP-Bench 2D meshes: texture only
+    save_obj(plain, obj / "mesh.obj")
+    (obj / "metadata.json").write_text(json.dumps({"object_name": inst.object_name}))
+    write_keypoints(inst.edit, inst.source, obj / "keypoints" / "0000")
+    ref = tmp_path / "reference" / inst.object_name
+    ref.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(13):
+        Image.fromarray(rng.integers(0, 255, (40, 40, 3), dtype=np.uint8)).save(ref / f"{i}.png")
+    bench_out = tmp_path / "out"
+    argv = [*flags, "--bench", str(tmp_path / "apap_2d"), "--reference", str(tmp_path / "reference"),
+            "--out", str(bench_out), "--figure-edits", "1"]
+    assert script("table1_giqa").main(argv) == 0
+    data = json.loads((bench_out / "table1_giqa_quick.json").read_text())
+    s = {r["key"]: r for r in data["summary"]}
+    assert s["ours"]["n"] == 1 and s["ours"]["giqa"] > 0 and s["ours"]["family_distance"] is None
+    assert list(data["references"].values()) == [13]
+    assert s["arap"]["handle_error"] < 1e-6
+
+
+@pytest.mark.slow
+def test_ablation_quick_reuses_table1_runs(shared):
+    runs, out, flags = shared
+    table1_runs = sorted(p for p in runs.glob("*/2d_*/ours/metrics.json"))
+    stamp = [p.stat().st_mtime_ns for p in table1_runs]
+    assert script("ablation_2d").main([*flags, "--edits", "1", "--planar-vertices", "400"]) == 0
+    s = _summary(out / "ablation_2d_quick.json")
+    for k in ("lh_only", "no_lora", "second_only", "arap_init", "poisson_init", "ours"):
+        assert s[k]["n"] == 1, k
+    assert [p.stat().st_mtime_ns for p in table1_runs] == stamp  # shared, not rerun
+    assert (out / "ablation_2d_quick.png").is_file()
+
+
+@pytest.mark.slow
+def test_synth_plausibility_and_fig3d_quick(shared):
+    runs, out, flags = shared
+    argv = [*flags, "--edits-2d", "1", "--edits-3d", "1", "--planar-vertices", "400", "--categories", "stool"]
+    assert script("synth_plausibility").main(argv) == 0
+    data = json.loads((out / "synth_plausibility_quick.json").read_text())
+    for dim in ("2d", "3d"):
+        s = {r["key"]: r for r in data["dims"][dim]["summary"]}
+        assert all(s[k]["n"] == 1 for k in ("ours", "lh_only", "arap")), dim
+        # build(θ') is in the family: the search starts at θ', what is left is meshing vs the exact outline
+        assert s["intended"]["chamfer_to_intended"] == 0.0 and s["intended"]["family_distance"] < 0.05
+        assert {w["n"] for w in data["dims"][dim]["wins"]} == {1}
+    assert (out / "synth_plausibility_quick_2d.png").is_file() and (out / "synth_plausibility_quick_3d.png").is_file()
+    i = flags.index("--n-reference")  # fig3d_compare scores no GIQA
+    fig_flags = flags[:i] + flags[i + 2:]
+    assert script("fig3d_compare").main([*fig_flags, "--categories", "stool", "--size", "48", "--render-spp", "2"]) == 0
+    from PIL import Image
+
+    w, h = Image.open(out / "fig3d_compare_quick.png").size
+    assert w > 9 * 48 and h > 48
+
+
+@pytest.mark.slow
+def test_jobs_use_a_process_pool(tmp_path):
+    tasks = common.synth_tasks("2d", 2, ["stool", "vase"], planar_vertices=400)
+    settings = common.RunSettings(prior="none", iters_first=5, family_candidates=3, family_evals=5)
+    statuses = common.run_batch(tasks, ["arap", "lh_only"], settings, tmp_path, jobs=2, log=lambda s: None)
+    assert sorted(s["task"] for s in statuses) == sorted(t.id for t in tasks)
+    assert all(s["ran"] == ["arap", "lh_only"] and not s["failed"] for s in statuses)
+
+
+@pytest.mark.slow
+def test_bench_deform_quick(tmp_path):
+    assert script("bench_deform").main(["--quick", "--prior", "none", "--cases", "2d", "--iters-first", "3",
+                                        "--frame-every", "0", "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "bench_deform_quick.json").read_text())
+    (row,) = data["rows"]
+    assert row["case"] == "2d" and row["M"] == 3 and 3000 < row["faces"] < 7000
+    assert 0 < row["stage1_s"] <= row["total_s"] and 0.1 < row["peak_gb"] < 8
