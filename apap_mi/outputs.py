@@ -10,31 +10,17 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
-import os
 import platform
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from apap_mi.fileio import atomic_write_bytes
 from apap_mi.geometry.mesh import Mesh, save_obj
 
 OUTPUT_FILES = ("report.json", "deformed.obj", "deformed.mtl", "deformed_texture.png", "summary.png", "optim.gif", "loss.png")
 WHITE = (1.0, 1.0, 1.0)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def atomic_write_json(path: Path, data) -> None:

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+
+from apap_mi.fileio import atomic_write_bytes
 
 DEFAULT_COLOR = (0.72, 0.72, 0.75)
 """Plain colour given to meshes that have neither a texture nor vertex colours."""
@@ -408,19 +409,6 @@ def load_mesh(path: str | os.PathLike, normalise: bool = True, object_name: str 
 # Writing
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_obj(mesh: Mesh, path: str | os.PathLike, input_units: bool = True) -> Path:
     """Write ``mesh`` as OBJ (+ .mtl and texture PNG when textured), atomically.
 
@@ -436,9 +424,9 @@ def save_obj(mesh: Mesh, path: str | os.PathLike, input_units: bool = True) -> P
         tex_name = f"{path.stem}_texture.png"
         buf = io.BytesIO()
         Image.fromarray((np.clip(mesh.texture, 0, 1) * 255 + 0.5).astype(np.uint8)).save(buf, format="PNG")
-        _atomic_write_bytes(path.parent / tex_name, buf.getvalue())
+        atomic_write_bytes(path.parent / tex_name, buf.getvalue())
         mtl = f"newmtl material_0\nKd 1 1 1\nmap_Kd {tex_name}\n"
-        _atomic_write_bytes(path.with_suffix(".mtl"), mtl.encode())
+        atomic_write_bytes(path.with_suffix(".mtl"), mtl.encode())
         lines.append(f"mtllib {path.with_suffix('.mtl').name}")
     if mesh.colors is not None:
         lines += [f"v {x:.9g} {y:.9g} {z:.9g} {r:.6g} {g:.6g} {b:.6g}" for (x, y, z), (r, g, b) in zip(V, mesh.colors)]
@@ -450,5 +438,5 @@ def save_obj(mesh: Mesh, path: str | os.PathLike, input_units: bool = True) -> P
         lines += [f"f {a+1}/{ta+1} {b+1}/{tb+1} {c+1}/{tc+1}" for (a, b, c), (ta, tb, tc) in zip(mesh.F, mesh.FTC)]
     else:
         lines += [f"f {a+1} {b+1} {c+1}" for a, b, c in mesh.F]
-    _atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
     return path
