@@ -86,13 +86,14 @@ def _vf(mesh) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
 
 
-def silhouette_iou_distance(mesh_a, mesh_b, resolution: int = 256) -> float:
+def silhouette_iou_distance(mesh_a, mesh_b, resolution: int = 1024) -> float:
     """1 - IoU of the orthographic xy silhouettes (the 2D rig's view) of two meshes in one frame.
 
     Args:
         mesh_a, mesh_b: :class:`Mesh` or (V, F) pairs, in the same units (e.g. a result and the
             intended target in the source's frame).
-        resolution: pixels across the common square window around both.
+        resolution: pixels across the common square window around both. Thin parts need many: at
+            256 pixels a table top is a few rows thick and one row more or less moves 1 - IoU by 0.1.
     """
     Va, Fa = _vf(mesh_a)
     Vb, Fb = _vf(mesh_b)
@@ -122,14 +123,15 @@ class FamilyFitConfig:
 
     n_candidates: int = 12
     """Family samples evaluated first (a coarse search); the best ones start the local searches."""
-    starts: int = 2
+    starts: int = 3
     """Local searches (Nelder-Mead in the unit box of the shape parameters)."""
-    max_evals: int = 40
-    """Evaluations per local search."""
+    max_evals: int | None = None
+    """Evaluations per local search; None: 40 in 3D, 100 in 2D (2D members are cheaper to compare,
+    and the thin parts of side views make their landscape rougher)."""
     n_samples: int = 1500
     """Surface samples per shape (3D)."""
-    resolution: int = 96
-    """Silhouette resolution (2D)."""
+    resolution: int = 1024
+    """Resolution of the final silhouette comparison (2D)."""
     seed: int = 0
     """Seed of the surface samples and of the candidates (``seed * 1000 + k`` for candidate k)."""
 
@@ -139,8 +141,8 @@ class FamilyFit:
     """Result of :func:`family_distance`.
 
     Attributes:
-        distance: the smallest distance found (Chamfer in 3D, 1 - IoU in 2D, both shapes normalised
-            to their own unit cube).
+        distance: the smallest distance found (Chamfer in 3D; in 2D, 1 - IoU of the silhouettes at the
+            θ of smallest region Chamfer), both shapes normalised to their own unit cube.
         params: the family member that attains it.
         evaluations: how many shapes were built.
         seconds: wall time.
@@ -152,15 +154,28 @@ class FamilyFit:
     seconds: float
 
 
+def _front_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Faces of a closed mesh facing the camera on +z: their projections tile its silhouette."""
+    n_z = (V[F[:, 1], 0] - V[F[:, 0], 0]) * (V[F[:, 2], 1] - V[F[:, 0], 1]) - (V[F[:, 1], 1] - V[F[:, 0], 1]) * (V[F[:, 2], 0] - V[F[:, 0], 0])
+    return F[n_z > 1e-14]
+
+
 def family_distance(mesh, category: str, init=None, config: FamilyFitConfig = FamilyFitConfig()) -> FamilyFit:
     """Distance from ``mesh`` to the closest member of a family, minimised over its shape parameters θ.
 
-    Both shapes are normalised to their own unit cube, so the question is only "is this still a
-    <category>", not "is it the right size". A planar mesh is compared by silhouette (1 - IoU) with the
-    side views of the family, a 3D mesh by symmetric Chamfer distance. The search is a coarse pass over
-    family samples (and ``init``, e.g. the source's θ), then bounded Nelder-Mead from the best few,
-    on the continuous shape parameters (integers and colours stay those of the start).
+    Both shapes are normalised to their own unit cube (unit square for a planar mesh), so the question
+    is only "is this still a <category>", not "is it the right size". A 3D mesh is compared by
+    symmetric Chamfer distance with the family's members. A planar mesh is compared with their side
+    views: the search minimises the Chamfer distance between the two REGIONS (area samples of the
+    2D mesh against the projected front faces of the member, and back), which varies smoothly with θ
+    where 1 - IoU of thin parts jumps pixel by pixel, and the reported distance is 1 - IoU of the
+    silhouettes at the best θ (at ``config.resolution``).
+
+    The search is a coarse pass over family samples (and ``init``, e.g. the source's θ), then bounded
+    Nelder-Mead from the best few, on the continuous shape parameters (integers and colours stay
+    those of the start).
     """
+    import igl
     from scipy.optimize import minimize
 
     from apap_mi.synth import family as get_family
@@ -175,31 +190,30 @@ def family_distance(mesh, category: str, init=None, config: FamilyFitConfig = Fa
     names = shape_fields(fam.params_type)
     lo = np.array([ranges(fam.params_type)[k][0] for k in names])
     hi = np.array([ranges(fam.params_type)[k][1] for k in names])
-
-    if planar:
-        window = Window(-0.55, -0.55, 1.1)
-        M = silhouette(V, F, window, config.resolution)
-        M_area = M.sum()
-    else:
-        import igl
-
-        X = sample_surface(V, F, config.n_samples, config.seed)
-        tree = igl.AABB()  # the mesh's tree is built once; each family member's is small
-        tree.init(V, F)
+    X = sample_surface(V, F, config.n_samples, config.seed)
+    tree = igl.AABB()  # the mesh's tree is built once; each family member's is small
+    tree.init(V, F)
     evaluations = 0
+
+    def member(params) -> tuple[np.ndarray, np.ndarray] | None:
+        """The family member in the frame of comparison: unit cube, or its side view in the unit square."""
+        try:
+            Vf, Ff = union_arrays(fam.parts(params))
+        except BuildError:
+            return None
+        Vf = _unit(Vf, False)
+        if planar:
+            Vf, Ff = _unit(Vf, True), _front_faces(Vf, Ff)
+            Vf[:, 2] = 0.0
+        return Vf, Ff
 
     def distance(params) -> float:
         nonlocal evaluations
         evaluations += 1
-        try:
-            Vf, Ff = union_arrays(fam.parts(params))
-        except BuildError:
+        m = member(params)
+        if m is None:
             return np.inf
-        Vf = _unit(Vf, False)
-        if planar:
-            Vf = _unit(Vf, True)
-            S = silhouette(Vf, Ff, window, config.resolution)
-            return float(1.0 - np.logical_and(M, S).sum() / max(np.logical_or(M, S).sum(), 1)) if M_area else np.inf
+        Vf, Ff = m
         Y = sample_surface(Vf, Ff, config.n_samples, config.seed + 1)
         d_y = np.sqrt(tree.squared_distance(V, F, Y)[0])
         return 0.5 * float(point_surface_distance(X, Vf, Ff).mean() + d_y.mean())
@@ -208,6 +222,7 @@ def family_distance(mesh, category: str, init=None, config: FamilyFitConfig = Fa
         x = lo + np.clip(u, 0.0, 1.0) * (hi - lo)
         return dataclasses.replace(base, **{k: float(v) for k, v in zip(names, x)})
 
+    max_evals = config.max_evals if config.max_evals is not None else (100 if planar else 40)
     candidates = [fam.sample(config.seed * 1000 + k) for k in range(config.n_candidates)]
     if init is not None:
         candidates.insert(0, init)
@@ -221,9 +236,11 @@ def family_distance(mesh, category: str, init=None, config: FamilyFitConfig = Fa
             v[i] += -0.15 if u0[i] > 0.5 else 0.15
             simplex.append(v)
         res = minimize(lambda u: distance(with_u(base, u)), u0, method="Nelder-Mead", bounds=[(0.0, 1.0)] * len(u0),
-                       options={"maxfev": config.max_evals, "initial_simplex": np.asarray(simplex), "xatol": 1e-3, "fatol": 1e-6})
+                       options={"maxfev": max_evals, "initial_simplex": np.asarray(simplex), "xatol": 1e-3, "fatol": 1e-6})
         if res.fun < best_d:
             best_d, best = float(res.fun), with_u(base, res.x)
+    if planar:
+        best_d = silhouette_iou_distance((V, F), member(best), config.resolution)
     return FamilyFit(distance=float(best_d), params=best, evaluations=evaluations, seconds=time.perf_counter() - t0)
 
 

@@ -124,7 +124,7 @@ def test_family_distance_is_small_for_members_and_grows_with_distortion():
     config = FamilyFitConfig(n_candidates=6, starts=1, max_evals=30)
     member = family_distance(mesh, "table", init=p, config=config)
     assert member.distance < 2e-3  # only the remeshing separates build(θ) from the exact union
-    assert member.evaluations <= 6 + 1 + 30 + 2
+    assert member.evaluations <= 6 + 1 + 30 + 2  # candidates, init, one local search (+ its simplex)
     bent = [family_distance(mesh.with_vertices(_bend(mesh.V, s)), "table", init=p, config=config).distance for s in (0.2, 0.5)]
     assert member.distance < bent[0] < bent[1], (member.distance, bent)
     # a member of another family is far from every table
