@@ -157,7 +157,8 @@ def test_edits_along_the_view_direction_are_not_offered_in_2d():
 
 
 def test_planar_edit_is_a_textured_2d_mesh_with_the_edit_projected():
-    (e,) = make_edits("mug", 0, ["handle_larger" if "handle_larger" in edit_names(family("mug"), family("mug").sample(0), "2d") else "handle_smaller"], dim="2d")
+    names = edit_names(family("mug"), family("mug").sample(0), "2d")
+    (e,) = make_edits("mug", 0, [n for n in names if n.startswith("handle_")], dim="2d")
     S, T = e.source, e.target
     assert S.is_planar and T.is_planar and e.dim == "2d"
     assert np.max(np.ptp(S.V, axis=0)) == pytest.approx(1.0)
