@@ -90,6 +90,8 @@ class DeformConfig:
     """Write state.pt every this many iterations (and at the end of each stage)."""
     frame_every: int = 10
     """Keep a frame for optim.gif every this many iterations (0: no animation)."""
+    picture_resolution: int = 256
+    """Resolution of summary.png and optim.gif frames (at least the optimiser's own)."""
     drop_floating: bool = False
     """Drop connected components that hold no anchor instead of stopping with an error."""
     deterministic: bool = False
@@ -465,12 +467,16 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
     if config.resolution is None:
         size = getattr(prior, "image_size", None) if prior is not None else None
         config = dataclasses.replace(config, resolution=2 * size if size else 256)
-    renderer = None
+    renderer = pictures = None
     if out is not None or config.runs_second_stage:
         from apap_mi.render import Renderer
 
         renderer = Renderer(mesh, views=config.dim, resolution=config.resolution, spp=config.spp,
                             look="unlit", variant=config.variant)
+        pictures = renderer
+        if out is not None and config.picture_resolution > config.resolution:
+            pictures = Renderer(mesh, views=config.dim, resolution=config.picture_resolution, spp=max(config.spp, 4),
+                                look="unlit", variant=config.variant)
 
     lora_info = None
     if config.runs_second_stage and config.lora:
@@ -489,7 +495,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
         first_stage = config.runs_first_stage and config.init == "lh"
         state = _State(J=J_init, stage=1 if first_stage else 2, iteration=0, optimizer=None)
 
-    frames = outputs.FrameRecorder(out / "frames", renderer) if out is not None and config.frame_every else None
+    frames = outputs.FrameRecorder(out / "frames", pictures) if out is not None and config.frame_every else None
     frame_hook = frames.add if frames is not None else None
     edit_t = (h_ids, T_h, T_a)
 
@@ -516,7 +522,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
         handle_error_after=handle_error(V_np, edit.handle_ids, edit.handle_targets),
     )
     if out is not None:
-        outputs.write_all(out, mesh, edit, result, renderer, frames, prior_name=getattr(prior, "name", config.prior),
+        outputs.write_all(out, mesh, edit, result, pictures, frames, prior_name=getattr(prior, "name", config.prior),
                           lora_info=lora_info)
     return result
 

@@ -67,7 +67,7 @@ def test_cli_prior_none(inputs):
 
 def test_api_embedded_prior_with_lora_cache(inputs):
     m, e, d = inputs
-    cfg = DeformConfig(iters_first=4, iters_second=4, lora_steps=2, resolution=32, spp=1, frame_every=2)
+    cfg = DeformConfig(iters_first=4, iters_second=4, lora_steps=2, resolution=32, spp=1, frame_every=2, picture_resolution=32)
     r = deform(m, e, cfg, out_dir=d / "tiny", prior=_tiny_prior(), progress=False)
     rep = _check_report(d / "tiny", 4, 4, "tiny")
     assert rep["lora"]["status"] == "trained" and (d / "tiny" / "lora").is_dir()
@@ -86,7 +86,7 @@ def test_cli_stable_diffusion_tiny_model(inputs, tmp_path_factory):
     out = d / "sd"
     assert cli(["deform", str(d / "mesh.obj"), "--edit", str(d / "edit.json"), "--prior", "sd", "--model", str(model),
                 "--iters-first", "3", "--iters-second", "3", "--lora-steps", "2", "--resolution", "32", "--spp", "1",
-                "--frame-every", "2", "--object", "square", "--out", str(out)]) == 0
+                "--frame-every", "2", "--picture-resolution", "32", "--object", "square", "--out", str(out)]) == 0
     r = _check_report(out, 3, 3, "sd")
     assert r["lora"]["status"] == "trained"
     meta = json.loads((out / "lora" / "metadata.json").read_text())
@@ -118,7 +118,7 @@ def test_second_stage_gradient_reaches_J_and_L_h_stays_bounded():
 def test_resume_reproduces_uninterrupted_run(inputs, monkeypatch):
     m, e, d = inputs
     cfg = DeformConfig(iters_first=6, iters_second=6, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0,
-                       deterministic=True)
+                       picture_resolution=32, deterministic=True)
     full = deform(m, e, cfg, out_dir=d / "full", prior=_tiny_prior(), progress=False)
 
     import apap_mi.deform as D
@@ -170,7 +170,8 @@ def test_non_finite_loss_stops_with_checkpoint(inputs):
 
     prior = _tiny_prior()
     prior.__class__ = Exploding
-    cfg = DeformConfig(iters_first=4, iters_second=4, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0)
+    cfg = DeformConfig(iters_first=4, iters_second=4, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0,
+                       picture_resolution=32)
     with pytest.raises(DeformError, match="NaN/Inf.*last good checkpoint"):
         deform(m, e, cfg, out_dir=d / "nan", prior=prior, progress=False)
     assert (d / "nan" / "state.pt").is_file() and not (d / "nan" / "report.json").exists()
@@ -201,7 +202,7 @@ def test_cli_resume_from_folder_alone(inputs, monkeypatch):
 
     monkeypatch.setattr(D, "handle_loss", interrupting)
     args = ["deform", str(d / "mesh.obj"), "--edit", str(d / "edit.json"), "--prior", "none", "--iters-first", "12",
-            "--resolution", "32", "--spp", "1", "--checkpoint-every", "4", "--out", str(out)]
+            "--resolution", "32", "--spp", "1", "--checkpoint-every", "4", "--picture-resolution", "32", "--out", str(out)]
     assert cli(args) == 130
     assert not (out / "report.json").exists() and (out / "command.json").is_file()
     monkeypatch.setattr(D, "handle_loss", real)

@@ -42,6 +42,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--device", help="torch device, e.g. cuda (also selects cuda_ad_rgb)")
     g.add_argument("--checkpoint-every", type=int)
     g.add_argument("--frame-every", type=int)
+    g.add_argument("--picture-resolution", type=int, help="resolution of summary.png and optim.gif (default 256)")
     g.add_argument("--drop-floating", action="store_true", help="drop components without anchors instead of failing")
     g.add_argument("--deterministic", action="store_true", help="bitwise reproducible runs (Dr.Jit on one thread)")
 
