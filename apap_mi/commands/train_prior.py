@@ -73,7 +73,7 @@ def add_parser(sub) -> None:
 
 
 def _load_or_render(args, image_size: int):
-    """(train, heldout) RenderSets: given files, the DIR cache, or fresh renders of the synth families."""
+    """(train, heldout, how they were made): given files, the DIR cache, or fresh renders of the families."""
     from apap_mi.prior.train_tiny import REFERENCE_SEEDS, TRAIN_SEEDS, RenderSet, generate_renders, synth_renderer
 
     if args.data is not None:
@@ -81,7 +81,7 @@ def _load_or_render(args, image_size: int):
         heldout = RenderSet.load(args.heldout_data) if args.heldout_data is not None else None
         if args.categories is not None and tuple(args.categories) != train.categories:
             raise SystemExit(f"error: --categories {args.categories} differ from {args.data}'s {train.categories}")
-        return train, heldout
+        return train, heldout, {"train_file": str(args.data), "heldout_file": str(args.heldout_data)}
     if args.heldout_data is not None:
         raise SystemExit("error: --heldout-data needs --data")
     from apap_mi import synth
@@ -115,7 +115,7 @@ def _load_or_render(args, image_size: int):
         data.save(path)
         meta.write_text(json.dumps(settings, indent=2) + "\n")
         sets.append(data)
-    return sets[0], sets[1]
+    return sets[0], sets[1], settings
 
 
 def run(args: argparse.Namespace) -> int:
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise SystemExit("error: --threads must be >= 1")
     torch.set_num_threads(args.threads)
-    train_set, heldout = _load_or_render(args, args.image_size)
+    train_set, heldout, data_info = _load_or_render(args, args.image_size)
     model_cfg = TinyPriorConfig(
         categories=train_set.categories, image_size=args.image_size, block_out_channels=args.channels,
         layers_per_block=args.layers_per_block, attention_levels=args.attention_levels,
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"[apap-mi] {len(train_set)} training images, {0 if heldout is None else len(heldout)} held out, "
           f"{len(model_cfg.categories)} categories at {model_cfg.image_size}px")
     state = train(args.out, train_set, heldout, model_cfg, cfg, resume=args.resume, device=args.device,
-                  progress=not args.no_progress, on_checkpoint=draw_samples)
+                  progress=not args.no_progress, on_checkpoint=draw_samples, data_info=data_info)
     last = state.evals[-1] if state.evals else {}
     print(f"[apap-mi] step {state.step}/{cfg.steps} in {state.seconds / 60:.1f} min; "
           f"train-subset loss {last.get('train_eval', float('nan')):.4f}, held-out {last.get('heldout_eval', float('nan')):.4f}; "

@@ -340,12 +340,14 @@ def train(
     progress: bool = True,
     on_checkpoint: Callable[[int, torch.nn.Module], None] | None = None,
     stop_after: int | None = None,
+    data_info: dict | None = None,
 ) -> TrainState:
     """Train (or resume) the embedded prior; writes checkpoint, log, loss curve and ``final/`` to out_dir.
 
     ``final/`` holds the EMA weights in the layout :class:`~apap_mi.prior.tiny.TinyPrior` loads.
     ``stop_after`` ends the run after that many steps of this call (a resumable pause, for tests).
     ``on_checkpoint(step, ema_unet)`` runs after each checkpoint (e.g. to draw a sample grid).
+    ``data_info`` (how the data was made) is recorded in ``final/config.json``.
     """
     from tqdm import tqdm
 
@@ -437,6 +439,8 @@ def train(
             "train_config": _cfg_dict(cfg),
             "seeds": {"train": [TRAIN_SEEDS.start, TRAIN_SEEDS.stop], "reference": [REFERENCE_SEEDS.start, REFERENCE_SEEDS.stop]},
         }
+        if data_info is not None:
+            summary["data"] = data_info
         save_tiny(out / "final", model_cfg, ema, extra=summary)
     return state
 
