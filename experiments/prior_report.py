@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -190,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = prior.config
     if args.heldout is not None:
         data = RenderSet.load(args.heldout)
-        source = str(args.heldout)
+        source = (f"{args.heldout.name}: seeds {int(data.seeds.min())}..{int(data.seeds.max())}, "
+                  f"{len(set(data.kinds.tolist()))} kinds ({', '.join(sorted(set(data.kinds.tolist())))})")
     else:
         seeds = range(REFERENCE_SEEDS.start, REFERENCE_SEEDS.start + args.per_category)
         data = generate_renders(cfg.categories, seeds, synth_renderer(2 * cfg.image_size, 8, exact=True), cfg.image_size)
@@ -203,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     untrained = build_unet(cfg, seed=0).eval()
     ac = prior.alphas_cumprod
     report = {
-        "machine": f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} thread(s)",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+                   f"{torch.get_num_threads()} torch thread(s)",
         "model": cfg.to_dict(),
         "parameters": sum(p.numel() for p in prior.unet.parameters()),
         "training": json.loads((Path(args.model or default_weights_dir()) / CONFIG_FILE).read_text())["training"],

@@ -47,8 +47,9 @@ class TinyPriorConfig:
     categories: tuple[str, ...] = ("object",)
     """Category names; class i is categories[i], class len(categories) is the null (unconditional) class."""
     image_size: int = 48
-    """Square resolution the model works at. 48 trains in under an hour on two CPU cores
-    (0.48 s per batch-32 step against 0.97 s at 64 with the same widths); renders are resized to it."""
+    """Square resolution the model works at; renders are resized to it (antialiased). Chosen for CPU
+    training: a batch-32 step of this UNet took 0.48 s at 48 px against 0.97 s at 64 px (same widths,
+    two idle cores); the shipped model trained 3,500 steps in 62 min on a shared 2-core machine."""
     block_out_channels: tuple[int, ...] = (16, 32, 64, 128)
     """UNet channel widths per resolution level (each level halves the resolution)."""
     layers_per_block: int = 1
@@ -129,10 +130,12 @@ class TinyPriorConfig:
 class TinySDSConfig(SDSConfig):
     """SDS settings of the embedded prior: the paper's form, with a guidance scale suited to this model.
 
-    SD needs s = 100 because text conditioning is weak against its broad image distribution; this
-    model's class embedding already separates the categories it was trained on, and large s drives
-    pixel-space predictions far outside the training range (the ±2 clamp then saturates on most
-    pixels). s is in the official form eps_c + s (eps_c - eps_u), i.e. standard CFG weight 1 + s.
+    SD needs s = 100 because text conditioning is weak against its broad image distribution. This
+    model's class embedding separates its categories directly, and DDIM samples degrade beyond s ~ 3
+    (at s = 6 backgrounds turn grainy and outlines break up; ``experiments/prior_report.py`` draws
+    s = 0 / 3 / 6 side by side). At s = 3 the mean |w(t)(eps_hat - eps)| on held-out renders is 0.036
+    and the ±2 clamp never acts; at s = 100 it is 0.78 and the clamp cuts 9% of the entries. s is in
+    the official form eps_c + s (eps_c - eps_u), i.e. standard CFG weight 1 + s.
     """
 
     guidance_scale: float = 3.0
@@ -171,26 +174,6 @@ def add_noise(x0: torch.Tensor, eps: torch.Tensor, alpha_bar: torch.Tensor) -> t
     """x_t = sqrt(alpha_bar_t) x0 + sqrt(1 - alpha_bar_t) eps, with alpha_bar (B,) broadcast over pixels."""
     a = alpha_bar.view(-1, 1, 1, 1)
     return a.sqrt() * x0 + (1.0 - a).sqrt() * eps
-
-
-def denoising_loss(
-    unet: UNet2DModel,
-    alphas_cumprod: torch.Tensor,
-    x0: torch.Tensor,
-    labels: torch.Tensor,
-    generator: torch.Generator | None = None,
-) -> torch.Tensor:
-    """The DDPM epsilon-prediction loss E_{t, eps} ||eps_phi(x_t, t, y) - eps||^2 (Sec. 3.2's L_LoRA form).
-
-    x0: (B, 3, S, S) in [-1, 1]; labels: (B,) class indices; t ~ U{0, T-1} per sample.
-    """
-    B = x0.shape[0]
-    T = alphas_cumprod.shape[0]
-    t = torch.randint(0, T, (B,), generator=generator, device="cpu").to(x0.device)
-    eps = torch.randn(x0.shape, generator=generator, device="cpu", dtype=x0.dtype).to(x0.device)
-    x_t = add_noise(x0, eps, alphas_cumprod.to(x0.device, x0.dtype)[t])
-    eps_pred = unet(x_t, t, class_labels=labels).sample
-    return F_nn.mse_loss(eps_pred, eps)
 
 
 class TinyPrior(Prior):
@@ -295,10 +278,12 @@ class TinyPrior(Prior):
         return sds_surrogate(x0, grad)
 
     def denoising_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Denoising loss of (B, 3, H, W) images in [0, 1] under the current category."""
+        """Denoising loss (Sec. 3.2) of (B, 3, H, W) images in [0, 1] under the current category.
+
+        One (t, eps) draw per image, as :func:`apap_mi.prior.lora.denoising_loss` (the LoRA objective).
+        """
         x0 = to_model_space(images.to(self.device, torch.float32), self.image_size)
-        labels = torch.full((x0.shape[0],), self._label, device=self.device)
-        return denoising_loss(self.unet, self.alphas_cumprod, x0, labels, generator)
+        return lora_lib.denoising_loss(self._predict_for_label, x0, self.alphas_cumprod, generator)
 
     def sample(
         self,
