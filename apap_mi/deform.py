@@ -94,6 +94,10 @@ class DeformConfig:
     """Resolution of summary.png and optim.gif frames (at least the optimiser's own)."""
     drop_floating: bool = False
     """Drop connected components that hold no anchor instead of stopping with an error."""
+    torch_threads: int | None = None
+    """Torch intra-op threads during the run; None -> 1 with the embedded prior (its small kernels gain
+    nothing from more threads, and under load two threads made each SDS step 10-30x slower),
+    torch's own setting otherwise."""
     deterministic: bool = False
     """Run Dr.Jit on one thread so the render gradients (float atomics) always sum in the same order:
     runs are then bitwise reproducible and --resume continues to exactly the uninterrupted result.
@@ -430,8 +434,15 @@ def deform(
     (bitwise with ``config.deterministic``).
     """
     config = config or DeformConfig()
-    with _DrJitThreads(1 if config.deterministic else None):
-        return _deform(mesh, edit, config, out_dir, resume, progress, prior)
+    threads = config.torch_threads if config.torch_threads is not None else (1 if config.prior == "tiny" else None)
+    previous = torch.get_num_threads()
+    try:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        with _DrJitThreads(1 if config.deterministic else None):
+            return _deform(mesh, edit, config, out_dir, resume, progress, prior)
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
