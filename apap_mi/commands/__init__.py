@@ -10,10 +10,4 @@ _COMMANDS = ("deform", "arap", "render", "synth", "train_prior", "mesh2d", "demo
 
 def add_all(subparsers) -> None:
     for name in _COMMANDS:
-        try:
-            module = importlib.import_module(f"apap_mi.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"apap_mi.commands.{name}":
-                continue  # command not built yet
-            raise
-        module.add_parser(subparsers)
+        importlib.import_module(f"apap_mi.commands.{name}").add_parser(subparsers)
