@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -44,8 +45,6 @@ def child(args) -> int:
     """Run one case in this process and write its measurements to ``args.json``."""
     import resource
 
-    import torch
-
     from apap_mi.deform import DeformConfig, deform
     from apap_mi.synth import make_edit
 
@@ -61,16 +60,30 @@ def child(args) -> int:
         wall = time.perf_counter() - t0
         report = json.loads((Path(tmp) / "report.json").read_text())
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_seconds = usage.ru_utime + usage.ru_stime
     out = {
         "case": args.child, "category": category, "seed": seed, "edit": edit_name,
         "vertices": len(e.source.V), "faces": len(e.source.F), "build_seconds": build_seconds,
         "deform_seconds": wall, "seconds": report["seconds"], "lora": report.get("lora"),
         "config": report["config"], "prior": report["prior"], "iterations": report["iterations"],
         "handle_error_before": result.handle_error_before, "handle_error_after": result.handle_error_after,
-        "peak_rss_gb": peak_kib / 2**20, "torch_threads": torch.get_num_threads(),
+        "peak_rss_gb": peak_kib / 2**20, "torch_threads": config_threads(report["config"]),
+        # Other processes on the machine slow a run down: the load average and the CPU time this process
+        # got (cpu_seconds / deform_seconds near the thread count means it had the cores to itself).
+        "load_average_end": os.getloadavg(), "cpu_seconds": cpu_seconds,
     }
     Path(args.json).write_text(json.dumps(out, indent=2))
     return 0
+
+
+def config_threads(config: dict):
+    """Torch threads during the optimisation: the config's, else deform's default (1 with the embedded prior)."""
+    if config.get("torch_threads") is not None:
+        return config["torch_threads"]
+    import torch
+
+    return 1 if config["prior"] == "tiny" else torch.get_num_threads()
 
 
 def parse(argv):
@@ -136,6 +149,8 @@ def main(argv=None) -> int:
         n2 = max(row["N"], 1)
         row["s2_per_iter"] = stage2.get("total", 0.0) / n2 if row["N"] else None
         row["time_goal"] = "met" if row["total_s"] <= row["goal_s"] else "missed"
+        row["load_1min"] = r["load_average_end"][0] if "load_average_end" in r else None
+        row["cpu_share"] = r["cpu_seconds"] / r["process_seconds"] if "cpu_seconds" in r else None
         row["memory_goal"] = "met" if row["peak_gb"] <= MEMORY_GOAL_GB else "missed"
         rows.append(row)
     columns = [Column("case", "case", "{}"), Column("faces", "faces", "{}"), Column("M", "M", "{}"), Column("N", "N", "{}"),
@@ -144,7 +159,9 @@ def main(argv=None) -> int:
                Column("stage2_s", "stage 2 s", "{:.1f}"), Column("total_s", "deform s", "{:.1f}"),
                Column("goal_s", "goal s", "{:.0f}"), Column("time_goal", "time goal", "{}"),
                Column("peak_gb", "peak GB", "{:.2f}"), Column("memory_goal", "≤ 4 GB", "{}")]
-    breakdown = [Column("case", "case", "{}"), Column("s2_per_iter", "stage 2 s / iter", "{:.3f}")] + [
+    breakdown = [Column("case", "case", "{}"), Column("load_1min", "load avg (end)", "{:.1f}"),
+                 Column("cpu_share", "CPU s / wall s", "{:.2f}"),
+                 Column("s2_per_iter", "stage 2 s / iter", "{:.3f}")] + [
         Column(f"s2_{k}", f"{k} s", "{:.1f}") for k in BREAKDOWN]
     machine = common.machine()
     notes = "\n".join([
@@ -155,7 +172,8 @@ def main(argv=None) -> int:
         f"frames every {args.frame_every} iterations); building the edit is not included.",
         "- Peak memory: `ru_maxrss` of the process that ran the case (Python, torch, Dr.Jit and the mesh).",
         f"- Machine: {machine['processor']}, {machine['cpus']} CPUs, torch {machine['torch']}, "
-        f"torch threads {results[0]['torch_threads'] if results else '?'}; other processes may share the CPUs.",
+        f"torch threads during the optimisation {results[0]['torch_threads'] if results else '?'}; other processes "
+        "may share the CPUs (see the load average and the CPU share).",
     ])
     sections = [("", common.markdown_table(rows, columns)), ("Stage 2 breakdown", common.markdown_table(rows, breakdown)),
                 ("Notes", notes)]

@@ -115,8 +115,9 @@ class RunSettings:
     """Torch device of the optimisation."""
     family_candidates: int = 12
     """Distance to the family: family samples of the coarse pass of each search (a metric setting)."""
-    family_evals: int = 40
-    """Distance to the family: Nelder-Mead evaluations of each search (a metric setting)."""
+    family_evals: int | None = None
+    """Distance to the family: Nelder-Mead evaluations of each search (a metric setting); None: the
+    metric's default (100 in 2D, 40 in 3D)."""
 
     def family_fit(self):
         """The :class:`apap_mi.metrics.FamilyFitConfig` of one of the two searches (from θ, from θ')."""
@@ -178,7 +179,7 @@ def add_settings_arguments(p: argparse.ArgumentParser, quick: dict) -> None:
     g.add_argument("--family-candidates", type=int, help=f"distance to the family: coarse samples per search "
                    f"(default {d.family_candidates}; --quick {quick.get('family_candidates', d.family_candidates)})")
     g.add_argument("--family-evals", type=int, help=f"distance to the family: Nelder-Mead evaluations per search "
-                   f"(default {d.family_evals}; --quick {quick.get('family_evals', d.family_evals)})")
+                   f"(default 100 in 2D, 40 in 3D; --quick {quick.get('family_evals', 'the default')})")
     p.add_argument("--quick", action="store_true", help="reduced sizes: runs in a few minutes on a 2-core CPU")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--runs", type=Path, default=RUNS, help=f"root of the per-edit run folders (default {RUNS})")
@@ -937,7 +938,8 @@ def settings_text(settings: RunSettings, quick: bool) -> str:
     return (f"prior `{d['prior']}` (weights {d['weights']}), M = {d['iters_first']}, "
             f"N = {fmt(d['iters_second'], '700 (2D) / 1000 (3D)')}, LoRA steps = {fmt(d['lora_steps'], '60 (2D) / 200 (3D)')}, "
             f"render resolution = {fmt(d['resolution'], 'prior preset')}, spp = {d['spp']}, seed = {d['seed']}; "
-            f"family fit {d['family_candidates']} samples + {d['family_evals']} Nelder-Mead evaluations per search"
+            f"distance to the family: two searches (from θ and θ'), each {d['family_candidates']} samples + "
+            f"{fmt(d['family_evals'], '100 (2D) / 40 (3D)')} Nelder-Mead evaluations"
             + (" (--quick)" if quick else ""))
 
 
