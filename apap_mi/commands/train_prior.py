@@ -26,8 +26,7 @@ def _names(text: str) -> tuple[str, ...]:
 
 
 def add_parser(sub) -> None:
-    from apap_mi.prior.tiny import TinyPriorConfig
-    from apap_mi.prior.train_tiny import TrainConfig
+    from apap_mi.prior.tiny_config import TinyPriorConfig, TrainConfig
 
     m, t = TinyPriorConfig(), TrainConfig()
     p = sub.add_parser("train-prior", help="train the embedded DDPM prior on APAP-Synth renders", description=__doc__,

@@ -1,23 +1,21 @@
-"""Meshes, differential operators and the differentiable Poisson solve (paper Sec. 3.1)."""
+"""Meshes, differential operators and the differentiable Poisson solve (paper Sec. 3.1).
 
-from apap_mi.geometry.mesh import (
-    DEFAULT_COLOR,
-    Mesh,
-    MeshError,
-    Normalization,
-    clean,
-    double_areas,
-    drop_small_components,
-    face_components,
-    load_mesh,
-    normalize,
-    save_obj,
-)
-from apap_mi.geometry.operators import flatten_jacobians, grad, jacobians, laplacian, mass
-from apap_mi.geometry.poisson import PoissonSystem, check_anchored_components
+Names are imported on first use (PEP 562): reading a mesh does not load torch.
+"""
 
-__all__ = [
-    "DEFAULT_COLOR", "Mesh", "MeshError", "Normalization", "PoissonSystem", "check_anchored_components",
-    "clean", "double_areas", "drop_small_components", "face_components", "flatten_jacobians", "grad",
-    "jacobians", "laplacian", "load_mesh", "mass", "normalize", "save_obj",
-]
+from importlib import import_module
+
+_WHERE = {
+    **dict.fromkeys(["DEFAULT_COLOR", "Mesh", "MeshError", "Normalization", "clean", "double_areas",
+                     "drop_small_components", "face_components", "load_mesh", "normalize", "save_obj"], "mesh"),
+    **dict.fromkeys(["flatten_jacobians", "grad", "jacobians", "laplacian", "mass"], "operators"),
+    **dict.fromkeys(["PoissonSystem", "check_anchored_components"], "poisson"),
+}
+
+__all__ = list(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(import_module(f"apap_mi.geometry.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'apap_mi.geometry' has no attribute {name!r}")

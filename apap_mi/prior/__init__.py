@@ -1,9 +1,23 @@
-"""Image priors for the SDS term of Alg. 1."""
+"""Image priors for the SDS term of Alg. 1.
 
-from apap_mi.prior.base import NoPrior, Prior, SDSConfig, composite, guided_noise, sample_timestep, sds_gradient, sds_surrogate
-from apap_mi.prior.factory import PRIOR_NAMES, load_prior
-from apap_mi.prior.lora import LoRAMetadata, LoRATrainConfig
-from apap_mi.prior.sd import ModelNotFoundError, StableDiffusionPrior
+Names are imported on first use (PEP 562), so ``import apap_mi.prior.tiny_config`` and the command
+line's help do not load torch and diffusers.
+"""
 
-__all__ = ["NoPrior", "Prior", "SDSConfig", "composite", "guided_noise", "sample_timestep", "sds_gradient", "sds_surrogate",
-           "PRIOR_NAMES", "load_prior", "LoRAMetadata", "LoRATrainConfig", "ModelNotFoundError", "StableDiffusionPrior"]
+from importlib import import_module
+
+_WHERE = {
+    "NoPrior": "base", "Prior": "base", "SDSConfig": "base", "composite": "base", "guided_noise": "base",
+    "sample_timestep": "base", "sds_gradient": "base", "sds_surrogate": "base",
+    "PRIOR_NAMES": "factory", "load_prior": "factory",
+    "LoRAMetadata": "lora", "LoRATrainConfig": "lora",
+    "ModelNotFoundError": "sd", "StableDiffusionPrior": "sd",
+}
+
+__all__ = list(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(import_module(f"apap_mi.prior.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'apap_mi.prior' has no attribute {name!r}")

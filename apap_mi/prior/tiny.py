@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -26,6 +26,7 @@ from safetensors.torch import load_file, save_file
 
 from apap_mi.prior import lora as lora_lib
 from apap_mi.prior.lora import LoRAMetadata, LoRATrainConfig
+from apap_mi.prior.tiny_config import TinyPriorConfig
 from apap_mi.prior.base import (
     Prior,
     SDSConfig,
@@ -38,92 +39,6 @@ from apap_mi.prior.base import (
 WEIGHTS_FILE = "unet.safetensors"
 CONFIG_FILE = "config.json"
 FORMAT_VERSION = 1
-
-
-@dataclass
-class TinyPriorConfig:
-    """Architecture, noise schedule and class list of the embedded DDPM (saved as ``config.json``)."""
-
-    categories: tuple[str, ...] = ("object",)
-    """Category names; class i is categories[i], class len(categories) is the null (unconditional) class."""
-    image_size: int = 48
-    """Square resolution the model works at; renders are resized to it (antialiased). Chosen for CPU
-    training: a batch-32 step of this UNet took 0.48 s at 48 px against 0.97 s at 64 px (same widths,
-    two idle cores); the shipped model trained 3,500 steps in 62 min on a shared 2-core machine."""
-    block_out_channels: tuple[int, ...] = (16, 32, 64, 128)
-    """UNet channel widths per resolution level (each level halves the resolution)."""
-    layers_per_block: int = 1
-    """ResNet blocks per level."""
-    attention_levels: int = 1
-    """How many of the lowest-resolution levels carry self-attention (the LoRA targets of Sec. 3.2)."""
-    attention_head_dim: int = 16
-    """Channels per attention head."""
-    norm_num_groups: int = 8
-    """GroupNorm groups; must divide every entry of block_out_channels."""
-    num_train_timesteps: int = 1000
-    """DDPM timesteps T."""
-    beta_schedule: str = "squaredcos_cap_v2"
-    """Noise schedule; the cosine schedule spends fewer steps on pure noise, which matters at low resolution."""
-
-    def __post_init__(self) -> None:
-        self.categories = tuple(self.categories)
-        self.block_out_channels = tuple(int(c) for c in self.block_out_channels)
-        if len(self.categories) == 0:
-            raise ValueError("TinyPriorConfig.categories is empty: give at least one category name")
-        if len(set(self.categories)) != len(self.categories):
-            raise ValueError(f"TinyPriorConfig.categories has duplicates: {self.categories}")
-        levels = len(self.block_out_channels)
-        if not 1 <= self.attention_levels <= levels:
-            raise ValueError(f"attention_levels must be in [1, {levels}], got {self.attention_levels}")
-        if self.image_size % (2 ** (levels - 1)) != 0:
-            raise ValueError(
-                f"image_size {self.image_size} must be divisible by 2^{levels - 1} (one halving per level "
-                f"after the first for block_out_channels={self.block_out_channels})"
-            )
-        bad = [c for c in self.block_out_channels if c % self.norm_num_groups or c % self.attention_head_dim]
-        if bad:
-            raise ValueError(
-                f"channel widths {bad} are not divisible by norm_num_groups={self.norm_num_groups} "
-                f"and attention_head_dim={self.attention_head_dim}"
-            )
-
-    @property
-    def null_class(self) -> int:
-        """Index of the unconditional class (the CFG 'empty prompt')."""
-        return len(self.categories)
-
-    def unet_kwargs(self) -> dict:
-        """Keyword arguments of diffusers.UNet2DModel for this configuration."""
-        levels = len(self.block_out_channels)
-        plain = levels - self.attention_levels
-        down = ("DownBlock2D",) * plain + ("AttnDownBlock2D",) * self.attention_levels
-        up = ("AttnUpBlock2D",) * self.attention_levels + ("UpBlock2D",) * plain
-        return dict(
-            sample_size=self.image_size,
-            in_channels=3,
-            out_channels=3,
-            block_out_channels=self.block_out_channels,
-            layers_per_block=self.layers_per_block,
-            down_block_types=down,
-            up_block_types=up,
-            attention_head_dim=self.attention_head_dim,
-            norm_num_groups=self.norm_num_groups,
-            num_class_embeds=len(self.categories) + 1,
-        )
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["categories"] = list(self.categories)
-        d["block_out_channels"] = list(self.block_out_channels)
-        return d
-
-    @staticmethod
-    def from_dict(d: dict) -> "TinyPriorConfig":
-        names = {f.name for f in fields(TinyPriorConfig)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown TinyPriorConfig fields {sorted(unknown)} (file written by a newer version?)")
-        return TinyPriorConfig(**d)
 
 
 @dataclass

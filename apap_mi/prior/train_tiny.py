@@ -23,7 +23,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F_nn
 
-from apap_mi.prior.tiny import TinyPriorConfig, add_noise, build_scheduler, build_unet, save_tiny
+from apap_mi.prior.tiny import add_noise, build_scheduler, build_unet, save_tiny
+from apap_mi.prior.tiny_config import TinyPriorConfig, TrainConfig
 
 # Seed ranges of APAP-Synth family samples. Disjoint, so the prior never trains on the shapes that
 # the reference set (k-NN GIQA) or the benchmark edits are drawn from.
@@ -237,40 +238,6 @@ def composite_batch(
 # --------------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------------
-@dataclass
-class TrainConfig:
-    """Optimisation settings of ``apap-mi train-prior``."""
-
-    steps: int = 7000
-    """Optimiser steps (batch_size images each)."""
-    batch_size: int = 32
-    """Images per step."""
-    lr: float = 1e-3
-    """Peak AdamW learning rate."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay."""
-    warmup_steps: int = 200
-    """Linear learning-rate warm-up; then cosine decay to lr * final_lr_fraction."""
-    final_lr_fraction: float = 0.1
-    """Learning rate at the last step, relative to lr."""
-    ema_decay: float = 0.999
-    """EMA decay of the shipped weights (ramped up as (1 + k) / (10 + k) early on); 0 disables EMA."""
-    class_dropout: float = 0.1
-    """Probability that a training label is replaced by the null class (CFG training)."""
-    flip: bool = True
-    """Random horizontal flips."""
-    grad_clip_norm: float = 1.0
-    """Gradient-norm clip per step."""
-    checkpoint_every: int = 250
-    """Steps between checkpoints, held-out evaluations, loss-curve and sample-grid updates."""
-    eval_timesteps: tuple[int, ...] = (50, 200, 400, 600, 800, 950)
-    """Fixed timesteps of the held-out evaluation (each image at each t, fixed noise)."""
-    eval_images: int = 256
-    """At most this many images from each evaluation set (train subset and held-out)."""
-    seed: int = 0
-    """Seed of initialisation, batches, noise, backgrounds and flips."""
-
-
 def lr_factor(step: int, cfg: TrainConfig) -> float:
     """Learning-rate multiplier at ``step`` (0-based): warm-up then cosine to final_lr_fraction."""
     if step < cfg.warmup_steps:
