@@ -48,7 +48,11 @@ class DeformConfig:
     iters_second: int | None = None
     """N: SecondStage iterations of L_h + L_SDS; None -> 700 for 2D, 1000 for 3D."""
     lr: float = 1e-3
-    """Adam learning rate on J in both stages."""
+    """Adam learning rate on J in both stages (the paper's), unless ``lr_second`` is set."""
+    lr_second: float | None = None
+    """Adam learning rate of the SecondStage; None -> ``lr``. Adam normalises each entry's step, so
+    where L_h is flat the SDS gradient moves J by about this much per iteration whatever w_sds is:
+    this, more than w_sds, sets how far a noisy prior can push the shape (experiments/results/sds_strength.md)."""
     w_h: float = 1.0
     """Weight of the handle loss L_h."""
     w_sds: float = 1.0
@@ -117,8 +121,10 @@ class DeformConfig:
         for name in ("iters_first", "checkpoint_every", "frame_every", "spp"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"lr must be a positive number, got {self.lr}")
+        for name in ("lr", "lr_second"):
+            value = getattr(self, name)
+            if value is not None and not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a positive number, got {value}")
         dim = ("2d" if mesh.is_planar else "3d") if self.dim == "auto" else self.dim
         two_d = dim == "2d"
         if self.resolution is not None:
@@ -325,7 +331,8 @@ def _run_stage(
 
     h_ids, T_h, T_a = edit_t
     J = state.J.detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([J], lr=config.lr)
+    lr = config.lr_second if stage == 2 and config.lr_second is not None else config.lr
+    opt = torch.optim.Adam([J], lr=lr)
     if state.optimizer is not None and state.stage == stage and state.iteration > 0:
         opt.load_state_dict(state.optimizer)
     start = state.iteration if state.stage == stage else 0

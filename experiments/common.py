@@ -45,7 +45,8 @@ if str(REPO) not in sys.path:
 import numpy as np  # noqa: E402
 
 import apap_mi  # noqa: E402,F401  (selects libLLVM before anything imports drjit)
-from apap_mi.prior.train_tiny import BENCHMARK_SEED_START, REFERENCE_SEEDS, TRAIN_SEEDS  # noqa: E402
+from apap_mi.prior.train_tiny import (  # noqa: E402
+    BENCHMARK_SEED_START, REFERENCE_SEEDS, TRAIN_SEEDS, VALIDATION_SEED_START)
 
 RESULTS = REPO / "experiments" / "results"
 """Where the tables and figures that are kept in the repository go."""
@@ -82,6 +83,11 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("arap_init", "Ours (ARAP init.)", overrides=(("init", "arap"),)),
     Method("poisson_init", "Ours (Poisson init.)", overrides=(("init", "poisson"),)),
     Method("ours", "Ours"),
+    # How strongly the SDS term acts (experiments/results/sds_strength.md): Adam normalises steps, so
+    # the SecondStage learning rate bounds how far the prior moves J; w_sds only reweighs it against L_h.
+    Method("ours_lr2_3e-4", "Ours (SecondStage lr 3e-4)", overrides=(("lr_second", 3e-4),)),
+    Method("ours_lr2_1e-4", "Ours (SecondStage lr 1e-4)", overrides=(("lr_second", 1e-4),)),
+    Method("ours_wsds_0.3", "Ours (w_sds 0.3)", overrides=(("w_sds", 0.3),)),
 )}
 """Every method the scripts compare, by key."""
 

@@ -11,8 +11,13 @@ APAP-Synth edits have a known plausible answer build(θ'), so plausibility is me
     python experiments/synth_plausibility.py --quick         # 1 + 1 edits, reduced iterations
     python experiments/synth_plausibility.py --edits-2d 12 --edits-3d 12 --iters-second 300 --jobs 2
 
-Writes ``synth_plausibility.{md,csv,json}`` and ``synth_plausibility_{2d,3d}.png`` into ``--out``: per
-dimension a table of means, and per metric on how many edits APAP beats each other method.
+    # how strongly should the SDS term act? settings compared on validation edits, not the benchmark's
+    python experiments/synth_plausibility.py --split validation --edits-2d 6 --edits-3d 4 --name sds_strength \
+        --methods ours ours_lr2_3e-4 ours_lr2_1e-4 ours_wsds_0.3 lh_only arap --jobs 2
+
+Writes ``NAME.{md,csv,json}`` and ``NAME_{2d,3d}.png`` into ``--out`` (NAME: synth_plausibility): per
+dimension a table of means, and per metric on how many edits each Alg. 1 method with SDS beats each
+baseline (L_h only, ARAP).
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ from experiments import common  # noqa: E402
 from experiments.common import Column  # noqa: E402
 
 METHOD_KEYS = ["ours", "lh_only", "arap"]
+BASELINES = ("lh_only", "arap")
+"""Methods without the SDS term: every other method is compared against each of them, edit by edit."""
 QUICK = {"edits_2d": 1, "edits_3d": 1, "iters_first": 60, "iters_second": 40, "lora_steps": 10,
          "family_candidates": 6, "family_evals": 15, "n_reference": 48}
 FULL = {"edits_2d": 12, "edits_3d": 12}
@@ -52,6 +59,12 @@ def parse(argv):
     p.add_argument("--planar-vertices", type=int, default=3000, help="vertices of the 2D meshes (default 3000)")
     p.add_argument("--out", type=Path, default=common.RESULTS, help="where the tables and figures go")
     p.add_argument("--figure-edits", type=int, default=12, help="edits per figure (default 12)")
+    p.add_argument("--methods", nargs="+", default=METHOD_KEYS, choices=sorted(common.METHODS),
+                   help=f"methods to compare (default: {' '.join(METHOD_KEYS)})")
+    p.add_argument("--split", choices=("benchmark", "validation"), default="benchmark",
+                   help=f"edit seeds: benchmark (from {common.BENCHMARK_SEED_START}) or validation (from "
+                   f"{common.VALIDATION_SEED_START}, for choosing settings)")
+    p.add_argument("--name", default="synth_plausibility", help="stem of the written files")
     common.add_settings_arguments(p, QUICK)
     return p.parse_args(argv)
 
@@ -66,13 +79,16 @@ def count(args, name: str) -> int:
 def main(argv=None) -> int:
     args = parse(argv)
     settings = common.settings_from_args(args, QUICK)
-    tasks = {"2d": common.synth_tasks("2d", count(args, "edits_2d"), args.categories, planar_vertices=args.planar_vertices),
-             "3d": common.synth_tasks("3d", count(args, "edits_3d"), args.categories)}
+    first_seed = common.VALIDATION_SEED_START if args.split == "validation" else common.BENCHMARK_SEED_START
+    tasks = {"2d": common.synth_tasks("2d", count(args, "edits_2d"), args.categories, first_seed=first_seed,
+                                      planar_vertices=args.planar_vertices),
+             "3d": common.synth_tasks("3d", count(args, "edits_3d"), args.categories, first_seed=first_seed)}
     root = args.runs / settings.tag()
-    stem = common.output_stem(args.out, "synth_plausibility", args.quick)
+    stem = common.output_stem(args.out, args.name, args.quick)
     all_tasks = tasks["2d"] + tasks["3d"]
-    statuses = common.run_batch(all_tasks, METHOD_KEYS, settings, root, jobs=args.jobs, progress=args.progress)
-    keys = ["source", *METHOD_KEYS, "intended"]
+    methods = list(dict.fromkeys(args.methods))
+    statuses = common.run_batch(all_tasks, methods, settings, root, jobs=args.jobs, progress=args.progress)
+    keys = ["source", *methods, "intended"]
     extractor, ext_name = common.feature_extractor(args.features)
     n_ref = args.n_reference or (QUICK["n_reference"] if args.quick else N_REFERENCE)
 
@@ -92,22 +108,26 @@ def main(argv=None) -> int:
         columns += [Column("wall_seconds", "s / edit", "{:.0f}")]
         columns_of[dim] = columns
         win_rows = []
-        for other in ("lh_only", "arap"):
-            for m in metric_keys:
-                if m not in METRICS:
-                    continue
-                w = common.wins(rows, "ours", other, m, METRICS[m][1], tol=TIE)
-                win_rows.append({"vs": common.METHODS[other].label, "metric": METRICS[m][0], **w})
-        win_cols = [Column("vs", "Ours vs", "{}"), Column("metric", "metric", "{}"), Column("better", "Ours better", "{}"),
-                    Column("tie", "tie", "{}"), Column("worse", "Ours worse", "{}"), Column("n", "edits", "{}")]
-        per_edit = per_edit_table(rows, dim, metric_keys)
-        figure = draw_figure(root, dim_tasks[: args.figure_edits], stem.with_name(f"{stem.name}_{dim}.png"))
+        for method in (k for k in methods if k not in BASELINES):
+            for other in (k for k in BASELINES if k in methods):
+                for m in metric_keys:
+                    if m not in METRICS:
+                        continue
+                    w = common.wins(rows, method, other, m, METRICS[m][1], tol=TIE)
+                    win_rows.append({"method": common.METHODS[method].label, "vs": common.METHODS[other].label,
+                                     "metric": METRICS[m][0], **w})
+        win_cols = [Column("method", "Method", "{}"), Column("vs", "vs", "{}"), Column("metric", "metric", "{}"),
+                    Column("better", "better", "{}"), Column("tie", "tie", "{}"), Column("worse", "worse", "{}"),
+                    Column("n", "edits", "{}")]
+        per_edit = per_edit_table(rows, dim, metric_keys, methods)
+        figure = draw_figure(root, dim_tasks[: args.figure_edits], stem.with_name(f"{stem.name}_{dim}.png"), methods)
         sections += [(f"{dim.upper()}: {len(dim_tasks)} edits", common.markdown_table(summary, columns)),
-                     (f"{dim.upper()}: APAP against each method, per edit", common.markdown_table(win_rows, win_cols)),
+                     (f"{dim.upper()}: each method with SDS against each baseline, per edit",
+                      common.markdown_table(win_rows, win_cols)),
                      (f"{dim.upper()}: per edit", per_edit)]
         if figure is not None:
             sections.append(("", f"![{dim} edits]({figure.name}): columns source, "
-                             + ", ".join(common.METHODS[k].label for k in METHOD_KEYS) + ", intended shape."))
+                             + ", ".join(common.METHODS[k].label for k in methods) + ", intended shape."))
         failures = [f"- {r['task']} / {r['key']}: {r.get('error')}" for r in rows if r.get("status") == "failed"]
         if failures:
             sections.append((f"{dim.upper()}: failed runs", "\n".join(failures)))
@@ -116,7 +136,7 @@ def main(argv=None) -> int:
         csv_rows += [{**s, "dim": dim} for s in summary]
 
     notes = "\n".join([
-        f"- Inputs: APAP-Synth edits with benchmark seeds from {common.BENCHMARK_SEED_START}, categories in turn.",
+        f"- Inputs: APAP-Synth edits with {args.split} seeds from {first_seed}, categories in turn.",
         f"- Settings: {common.settings_text(settings, args.quick)}.",
         "- 'Source (no edit)' and 'Intended build(θ')' are reference rows: what doing nothing and the known answer score.",
         "- Distances in the source's normalised units (Chamfer) or as 1 − IoU of silhouettes; the distance to the family "
@@ -127,43 +147,45 @@ def main(argv=None) -> int:
     ])
     sections.insert(0, ("Setup", notes))
     csv_cols = [Column("dim", "dim", "{}")] + [c for c in columns_of.get("2d", columns_of.get("3d", []))]
-    written = common.write_report(stem, "APAP-Synth plausibility: APAP vs L_h only vs ARAP",
+    title = ("APAP-Synth plausibility: APAP vs L_h only vs ARAP" if methods == METHOD_KEYS else
+             "APAP-Synth plausibility: " + " vs ".join(common.METHODS[k].label for k in methods))
+    written = common.write_report(stem, f"{title} ({args.split} edits)" if args.split != "benchmark" else title,
                                   sections, data, csv_rows, csv_cols)
     print("\n\n".join(text for _, text in sections[1:4]))
     print("[experiments] wrote " + ", ".join(str(p) for p in written))
     return 0
 
 
-def per_edit_table(rows: list[dict], dim: str, metric_keys: list[str]) -> str:
+def per_edit_table(rows: list[dict], dim: str, metric_keys: list[str], methods: list[str]) -> str:
     """One line per edit: the metric that decides 'more plausible' for each method side by side."""
     shown = [m for m in ("handle_error", "iou_distance_to_intended" if dim == "2d" else "chamfer_to_intended",
                          "family_distance", "giqa") if m in metric_keys]
     by: dict[str, dict] = {}
     for r in rows:
         by.setdefault(r["task"], {})[r["key"]] = r
-    head = ["edit"] + [f"{METRICS[m][0]} ({k})" for m in shown for k in METHOD_KEYS]
+    head = ["edit"] + [f"{METRICS[m][0]} ({k})" for m in shown for k in methods]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for task, d in by.items():
         cells = [task]
         for m in shown:
-            for k in METHOD_KEYS:
+            for k in methods:
                 v = d.get(k, {}).get(m)
                 cells.append("–" if v is None else (f"{v:.2f}" if m == "giqa" else f"{v:.4f}"))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def draw_figure(root: Path, tasks: list, path: Path, resolution: int = 160) -> Path | None:
+def draw_figure(root: Path, tasks: list, path: Path, methods: list[str], resolution: int = 160) -> Path | None:
     cells, labels = [], []
     for t in tasks:
         if not (root / t.id / "case.npz").is_file():
             continue
         inst = common.load_instance(root / t.id)
-        cells.append(common.comparison_row(inst, [common.load_result(root, t.id, k) for k in METHOD_KEYS], resolution))
+        cells.append(common.comparison_row(inst, [common.load_result(root, t.id, k) for k in methods], resolution))
         labels.append(t.id.replace("_", "\n", 2))
     if not cells:
         return None
-    cols = ["source"] + [common.METHODS[k].label for k in METHOD_KEYS] + ["intended build(theta')"]
+    cols = ["source"] + [common.METHODS[k].label for k in methods] + ["intended build(theta')"]
     return common.save_png(path, common.label_grid(cells, cols, labels))
 
 

@@ -115,6 +115,34 @@ def test_second_stage_gradient_reaches_J_and_L_h_stays_bounded():
     assert h[30:].max() < 10 * h[0]
 
 
+@pytest.mark.parametrize("stages, lr, lr_second, expected", [
+    ("first", 2e-3, 5e-4, 2e-3),   # FirstStage steps with lr
+    ("second", 2e-3, 5e-4, 5e-4),  # SecondStage with lr_second when given
+    ("second", 2e-3, None, 2e-3),  # ... and with lr otherwise
+])
+def test_each_stage_steps_with_its_learning_rate(stages, lr, lr_second, expected):
+    """Adam's first step is lr * g / (|g| + eps) per entry: at most lr, and lr itself where |g| >> eps."""
+    from apap_mi.geometry import PoissonSystem
+
+    m = grid_mesh(6, jitter=0.2)
+    e = Edit([40], m.V[[40]] + [0.0, 0.1, 0.0], [3], m.V[[3]])
+    cfg = DeformConfig(stages=stages, iters_first=1, iters_second=1, lr=lr, lr_second=lr_second, lora=False,
+                       resolution=24, spp=1, region_anchors=False)
+    r = deform(m, e, cfg, prior=_tiny_prior(), progress=False)
+    step = (r.J - PoissonSystem(m.V, m.F, e.anchor_ids).J0).abs()
+    assert float(step.max()) <= expected * (1 + 1e-9)
+    np.testing.assert_allclose(float(step.max()), expected, rtol=1e-4)
+    assert float(step[step > 0.5 * expected].median()) == pytest.approx(expected, rel=1e-3)
+
+
+def test_bad_learning_rates_are_refused():
+    m = grid_mesh(4)
+    e = Edit([20], m.V[[20]] + [0.0, 0.1, 0.0], [0], m.V[[0]])
+    for bad in (dict(lr=0.0), dict(lr_second=-1e-3), dict(lr_second=float("nan"))):
+        with pytest.raises(ValueError, match="must be a positive number"):
+            DeformConfig(prior="none", **bad).resolved(m, e)
+
+
 def test_resume_reproduces_uninterrupted_run(inputs, monkeypatch):
     m, e, d = inputs
     cfg = DeformConfig(iters_first=6, iters_second=6, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0,

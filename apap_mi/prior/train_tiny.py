@@ -34,6 +34,9 @@ REFERENCE_SEEDS = range(10_000, 11_000)
 """Seeds of the reference set (held-out denoising loss, GIQA reference renders)."""
 BENCHMARK_SEED_START = 20_000
 """First seed of benchmark edits; every benchmark seed is >= this."""
+VALIDATION_SEED_START = 30_000
+"""First seed of validation edits, for choosing settings without looking at the benchmark (benchmark
+batches take seed 20000 + k in round k, far fewer than 10000 rounds)."""
 
 CHECKPOINT_FILE = "checkpoint.pt"
 
