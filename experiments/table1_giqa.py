@@ -5,7 +5,7 @@ Ours. DragDiffusion needs its own model and is listed as not run. Beside k-NN GI
 APAP-Synth plausibility metrics (handle error, distance to the intended shape build(θ'), distance to
 the family), and two reference rows: the unedited source and the intended shape itself.
 
-    python experiments/table1_giqa.py                      # APAP-Synth 2D, embedded prior (27 edits)
+    python experiments/table1_giqa.py                      # APAP-Synth 2D, embedded prior (18 edits)
     python experiments/table1_giqa.py --quick              # 2 edits, reduced iterations: a few minutes
     python experiments/table1_giqa.py --bench data/apap_2d --prior sd --model PATH --reference REF_DIR
 
@@ -35,7 +35,7 @@ PAPER_GIQA = {"arap": 4.753, "dragdiffusion": 4.545, "lh_only": 4.797, "arap_ini
 """Table 1 of the paper (x 10^-2; APAP-Bench 2D, SD 2.1 prior, InceptionV3 features)."""
 QUICK = {"edits": 2, "iters_first": 60, "iters_second": 60, "lora_steps": 10,
          "family_candidates": 6, "family_evals": 15, "n_reference": 48}
-FULL_EDITS = 27
+FULL_EDITS = 18
 N_REFERENCE = 200
 
 
