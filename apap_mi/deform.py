@@ -50,9 +50,10 @@ class DeformConfig:
     lr: float = 1e-3
     """Adam learning rate on J in both stages (the paper's), unless ``lr_second`` is set."""
     lr_second: float | None = None
-    """Adam learning rate of the SecondStage; None -> ``lr``. Adam normalises each entry's step, so
-    where L_h is flat the SDS gradient moves J by about this much per iteration whatever w_sds is:
-    this, more than w_sds, sets how far a noisy prior can push the shape (experiments/results/sds_strength.md)."""
+    """Adam learning rate of the SecondStage; None -> ``lr``. Adam normalises each entry's step (at
+    most about lr per iteration), so where L_h is flat the SDS gradient moves J by up to this much
+    per iteration whatever w_sds is; w_sds only reweighs L_SDS where L_h also pulls. This, more
+    than w_sds, bounds how far a noisy prior can push the shape (experiments/results/sds_strength.md)."""
     w_h: float = 1.0
     """Weight of the handle loss L_h."""
     w_sds: float = 1.0
