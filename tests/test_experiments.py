@@ -256,6 +256,13 @@ def test_synth_plausibility_and_fig3d_quick(shared):
         assert s["intended"]["chamfer_to_intended"] == 0.0 and s["intended"]["family_distance"] < 0.05
         assert {w["n"] for w in data["dims"][dim]["wins"]} == {1}
     assert (out / "synth_plausibility_quick_2d.png").is_file() and (out / "synth_plausibility_quick_3d.png").is_file()
+    # other methods on validation seeds: every method with SDS is compared with each baseline present
+    argv_v = [*flags, "--edits-2d", "1", "--edits-3d", "0", "--planar-vertices", "400", "--categories", "stool",
+              "--split", "validation", "--methods", "ours_wsds_0.3", "lh_only", "--name", "validation"]
+    assert script("synth_plausibility").main(argv_v) == 0
+    v = json.loads((out / "validation_quick.json").read_text())
+    assert [t.split("_")[2] for t in v["dims"]["2d"]["tasks"]] == ["30000"] and "3d" not in v["dims"]
+    assert {(w["method"], w["vs"]) for w in v["dims"]["2d"]["wins"]} == {("Ours (w_sds 0.3)", "Ours (L_h only)")}
     i = flags.index("--n-reference")  # fig3d_compare scores no GIQA
     fig_flags = flags[:i] + flags[i + 2:]
     assert script("fig3d_compare").main([*fig_flags, "--categories", "stool", "--size", "48", "--render-spp", "2"]) == 0
