@@ -26,17 +26,12 @@ METHOD_KEYS = ["lh_only", "no_lora", "second_only", "arap_init", "poisson_init",
 QUICK = {"edits": 2, "iters_first": 60, "iters_second": 60, "lora_steps": 10,
          "family_candidates": 6, "family_evals": 15, "n_reference": 48}
 FULL_EDITS = 9
-N_REFERENCE = 200
 
 
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--edits", type=int, help=f"APAP-Synth 2D edits (default {FULL_EDITS}; --quick {QUICK['edits']})")
-    p.add_argument("--categories", nargs="+", help="APAP-Synth categories (default: all)")
-    p.add_argument("--n-reference", type=int, help=f"family renders per category for GIQA (default {N_REFERENCE})")
-    p.add_argument("--features", help="TorchScript feature network for GIQA (default: HOG + colour layout)")
-    p.add_argument("--planar-vertices", type=int, default=3000, help="vertices of APAP-Synth 2D meshes (default 3000)")
-    p.add_argument("--out", type=Path, default=common.RESULTS, help="where the table and figure go")
+    common.add_synth_arguments(p)
     p.add_argument("--resolution-figure", type=int, default=160, help="pixels per figure cell (default 160)")
     common.add_settings_arguments(p, QUICK)
     return p.parse_args(argv)
@@ -52,8 +47,7 @@ def main(argv=None) -> int:
     keys = ["source", *METHOD_KEYS, "intended"]
     rows = common.load_rows(root, tasks, keys)
     extractor, ext_name = common.feature_extractor(args.features)
-    refs = common.add_giqa(rows, root, args.n_reference or (QUICK["n_reference"] if args.quick else N_REFERENCE),
-                           extractor, ext_name)
+    refs = common.add_giqa(rows, root, common.reference_count(args, QUICK), extractor, ext_name)
     metric_keys = ["giqa", "handle_error", "iou_distance_to_intended", "chamfer_to_intended", "family_distance",
                    "wall_seconds"]
     summary = common.summarise(rows, keys, metric_keys)
@@ -62,18 +56,8 @@ def main(argv=None) -> int:
                Column("chamfer_to_intended", "Chamfer to intended ↓"), Column("family_distance", "dist. to family ↓"),
                Column("wall_seconds", "s / edit", "{:.0f}")]
 
-    cells, labels = [], []
-    for t in tasks:
-        if (root / t.id / "case.npz").is_file():
-            inst = common.load_instance(root / t.id)
-            cells.append(common.comparison_row(inst, [common.load_result(root, t.id, k) for k in METHOD_KEYS],
-                                               args.resolution_figure))
-            labels.append(t.id.replace("_", "\n", 2))
-    figure = None
     stem = common.output_stem(args.out, "ablation_2d", args.quick)
-    if cells:
-        cols = ["source"] + [common.METHODS[k].label for k in METHOD_KEYS] + ["intended build(theta')"]
-        figure = common.save_png(stem.with_suffix(".png"), common.label_grid(cells, cols, labels))
+    figure = common.comparison_figure(root, tasks, METHOD_KEYS, stem.with_suffix(".png"), args.resolution_figure)
 
     notes = "\n".join([
         f"- Inputs: {len(tasks)} APAP-Synth 2D edits (benchmark seeds from {common.BENCHMARK_SEED_START}).",
@@ -83,10 +67,10 @@ def main(argv=None) -> int:
         "- The paper shows this ablation as pictures only (supplementary); its Table 1 scores rows (1), (4), (5), (6).",
         f"- Machine: {common.machine()['processor']}, {common.machine()['cpus']} CPUs.",
     ])
-    failures = [f"- {r['task']} / {r['key']}: {r.get('error')}" for r in rows if r.get("status") == "failed"]
+    failures = common.failure_lines(rows)
     sections = [("", common.markdown_table(summary, columns)), ("Notes", notes)]
     if failures:
-        sections.append(("Failed runs", "\n".join(failures)))
+        sections.append(("Failed runs", failures))
     if figure is not None:
         sections.append(("Figure", f"![ablation grid]({figure.name})"))
     data = {"summary": summary, "rows": rows, "settings": settings.describe(), "quick": args.quick,

@@ -55,6 +55,8 @@ RUNS = REPO / "experiments" / "runs"
 
 GIQA_RESOLUTION = 64
 """Side of the canonical renders scored by k-NN GIQA (``default_features`` works at 64 px)."""
+N_REFERENCE = 200
+"""Family renders per category in the GIQA reference set of a full (not --quick) run."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -190,6 +192,25 @@ def add_settings_arguments(p: argparse.ArgumentParser, quick: dict) -> None:
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--runs", type=Path, default=RUNS, help=f"root of the per-edit run folders (default {RUNS})")
     p.add_argument("--progress", action="store_true", help="progress bars of each optimisation")
+
+
+def add_synth_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags of the scripts that run APAP-Synth edits and score them: inputs, GIQA, where results go."""
+    p.add_argument("--categories", nargs="+", help="APAP-Synth categories (default: all)")
+    p.add_argument("--n-reference", type=int, help=f"family renders per category for GIQA (default {N_REFERENCE})")
+    p.add_argument("--features", help="TorchScript feature network for GIQA (default: HOG + colour layout)")
+    p.add_argument("--planar-vertices", type=int, default=3000, help="vertices of APAP-Synth 2D meshes (default 3000)")
+    p.add_argument("--out", type=Path, default=RESULTS, help="where the tables and figures go")
+
+
+def reference_count(args: argparse.Namespace, quick: dict) -> int:
+    """GIQA reference renders per category: ``--n-reference``, else the --quick value, else N_REFERENCE."""
+    return args.n_reference or (quick["n_reference"] if args.quick else N_REFERENCE)
+
+
+def failure_lines(rows: list[dict]) -> str:
+    """One Markdown list line per failed run (empty when none failed)."""
+    return "\n".join(f"- {r['task']} / {r['key']}: {r.get('error')}" for r in rows if r.get("status") == "failed")
 
 
 def settings_from_args(args: argparse.Namespace, quick: dict) -> RunSettings:
@@ -1032,6 +1053,21 @@ def comparison_row(inst: Instance, results: list[np.ndarray | None], resolution:
         Rt = figure_renderer(inst.target, planar, resolution)
         cells.append(picture(Rt, inst.target.V))
     return cells
+
+
+def comparison_figure(root: Path, tasks: list, methods: list[str], path: Path, resolution: int = 160) -> Path | None:
+    """One row per finished task (source, each method, the intended shape where known) saved to ``path``."""
+    cells, labels = [], []
+    for t in tasks:
+        if not (root / t.id / "case.npz").is_file():
+            continue
+        inst = load_instance(root / t.id)
+        cells.append(comparison_row(inst, [load_result(root, t.id, k) for k in methods], resolution))
+        labels.append(t.id.replace("_", "\n", 2))
+    if not cells:
+        return None
+    cols = ["source"] + [METHODS[k].label for k in methods] + ["intended build(theta')"]
+    return save_png(path, label_grid(cells, cols, labels))
 
 
 def load_result(root: Path, task_id: str, key: str) -> np.ndarray | None:

@@ -37,7 +37,6 @@ BASELINES = ("lh_only", "arap")
 QUICK = {"edits_2d": 1, "edits_3d": 1, "iters_first": 60, "iters_second": 40, "lora_steps": 10,
          "family_candidates": 6, "family_evals": 15, "n_reference": 48}
 FULL = {"edits_2d": 12, "edits_3d": 12}
-N_REFERENCE = 200
 METRICS = {  # key -> (header, higher is better)
     "handle_error": ("handle err. ↓", False),
     "iou_distance_to_intended": ("1−IoU to intended ↓", False),
@@ -53,11 +52,7 @@ def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--edits-2d", type=int, help=f"2D edits (default {FULL['edits_2d']}; --quick {QUICK['edits_2d']})")
     p.add_argument("--edits-3d", type=int, help=f"3D edits (default {FULL['edits_3d']}; --quick {QUICK['edits_3d']})")
-    p.add_argument("--categories", nargs="+", help="APAP-Synth categories (default: all)")
-    p.add_argument("--n-reference", type=int, help=f"family renders per category for GIQA (default {N_REFERENCE})")
-    p.add_argument("--features", help="TorchScript feature network for GIQA (default: HOG + colour layout)")
-    p.add_argument("--planar-vertices", type=int, default=3000, help="vertices of the 2D meshes (default 3000)")
-    p.add_argument("--out", type=Path, default=common.RESULTS, help="where the tables and figures go")
+    common.add_synth_arguments(p)
     p.add_argument("--figure-edits", type=int, default=12, help="edits per figure (default 12)")
     p.add_argument("--methods", nargs="+", default=METHOD_KEYS, choices=sorted(common.METHODS),
                    help=f"methods to compare (default: {' '.join(METHOD_KEYS)})")
@@ -90,7 +85,7 @@ def main(argv=None) -> int:
     statuses = common.run_batch(all_tasks, methods, settings, root, jobs=args.jobs, progress=args.progress)
     keys = ["source", *methods, "intended"]
     extractor, ext_name = common.feature_extractor(args.features)
-    n_ref = args.n_reference or (QUICK["n_reference"] if args.quick else N_REFERENCE)
+    n_ref = common.reference_count(args, QUICK)
 
     sections, data = [], {"settings": settings.describe(), "quick": args.quick, "machine": common.machine(),
                           "features": ext_name, "runs": str(root), "statuses": statuses, "dims": {}}
@@ -120,7 +115,8 @@ def main(argv=None) -> int:
                     Column("better", "better", "{}"), Column("tie", "tie", "{}"), Column("worse", "worse", "{}"),
                     Column("n", "edits", "{}")]
         per_edit = per_edit_table(rows, dim, metric_keys, methods)
-        figure = draw_figure(root, dim_tasks[: args.figure_edits], stem.with_name(f"{stem.name}_{dim}.png"), methods)
+        figure = common.comparison_figure(root, dim_tasks[: args.figure_edits], methods,
+                                          stem.with_name(f"{stem.name}_{dim}.png"))
         sections += [(f"{dim.upper()}: {len(dim_tasks)} edits", common.markdown_table(summary, columns)),
                      (f"{dim.upper()}: each method with SDS against each baseline, per edit",
                       common.markdown_table(win_rows, win_cols)),
@@ -128,9 +124,9 @@ def main(argv=None) -> int:
         if figure is not None:
             sections.append(("", f"![{dim} edits]({figure.name}): columns source, "
                              + ", ".join(common.METHODS[k].label for k in methods) + ", intended shape."))
-        failures = [f"- {r['task']} / {r['key']}: {r.get('error')}" for r in rows if r.get("status") == "failed"]
+        failures = common.failure_lines(rows)
         if failures:
-            sections.append((f"{dim.upper()}: failed runs", "\n".join(failures)))
+            sections.append((f"{dim.upper()}: failed runs", failures))
         data["dims"][dim] = {"summary": summary, "wins": win_rows, "rows": rows, "references": refs,
                              "tasks": [t.id for t in dim_tasks]}
         csv_rows += [{**s, "dim": dim} for s in summary]
@@ -173,20 +169,6 @@ def per_edit_table(rows: list[dict], dim: str, metric_keys: list[str], methods: 
                 cells.append("–" if v is None else (f"{v:.2f}" if m == "giqa" else f"{v:.4f}"))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def draw_figure(root: Path, tasks: list, path: Path, methods: list[str], resolution: int = 160) -> Path | None:
-    cells, labels = [], []
-    for t in tasks:
-        if not (root / t.id / "case.npz").is_file():
-            continue
-        inst = common.load_instance(root / t.id)
-        cells.append(common.comparison_row(inst, [common.load_result(root, t.id, k) for k in methods], resolution))
-        labels.append(t.id.replace("_", "\n", 2))
-    if not cells:
-        return None
-    cols = ["source"] + [common.METHODS[k].label for k in methods] + ["intended build(theta')"]
-    return common.save_png(path, common.label_grid(cells, cols, labels))
 
 
 if __name__ == "__main__":

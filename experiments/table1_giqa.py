@@ -36,21 +36,16 @@ PAPER_GIQA = {"arap": 4.753, "dragdiffusion": 4.545, "lh_only": 4.797, "arap_ini
 QUICK = {"edits": 2, "iters_first": 60, "iters_second": 60, "lora_steps": 10,
          "family_candidates": 6, "family_evals": 15, "n_reference": 48}
 FULL_EDITS = 18
-N_REFERENCE = 200
 
 
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--edits", type=int, help=f"APAP-Synth 2D edits (default {FULL_EDITS}; --quick {QUICK['edits']})")
-    p.add_argument("--categories", nargs="+", help="APAP-Synth categories (default: all)")
     p.add_argument("--bench", type=Path, help="an APAP-Bench 2D folder (official layout) instead of APAP-Synth")
     p.add_argument("--lora-root", type=Path, help="APAP-Bench LoRA folders (listed in the runs' cases; Alg. 1 "
                    "trains its own LoRA per edit)")
     p.add_argument("--reference", type=Path, help="GIQA reference images: REF/<object_name>/*.png or REF/*.png")
-    p.add_argument("--n-reference", type=int, help=f"family renders per category for GIQA (default {N_REFERENCE})")
-    p.add_argument("--features", help="TorchScript feature network for GIQA (default: HOG + colour layout)")
-    p.add_argument("--planar-vertices", type=int, default=3000, help="vertices of APAP-Synth 2D meshes (default 3000)")
-    p.add_argument("--out", type=Path, default=common.RESULTS, help="where the table and figure go")
+    common.add_synth_arguments(p)
     p.add_argument("--figure-edits", type=int, default=8, help="edits shown in the figure (default 8)")
     common.add_settings_arguments(p, QUICK)
     return p.parse_args(argv)
@@ -72,8 +67,7 @@ def main(argv=None) -> int:
     keys = ["source", *METHOD_KEYS, "intended"]
     rows = common.load_rows(root, tasks, keys)
     extractor, ext_name = common.feature_extractor(args.features)
-    n_ref = args.n_reference or (QUICK["n_reference"] if args.quick else N_REFERENCE)
-    refs = common.add_giqa(rows, root, n_ref, extractor, ext_name, args.reference)
+    refs = common.add_giqa(rows, root, common.reference_count(args, QUICK), extractor, ext_name, args.reference)
     metric_keys = ["giqa", "handle_error", "iou_distance_to_intended", "chamfer_to_intended", "family_distance",
                    "wall_seconds"]
     summary = common.summarise(rows, keys, metric_keys)
@@ -97,7 +91,7 @@ def main(argv=None) -> int:
     figure = None
     stem = common.output_stem(args.out, "table1_giqa", args.quick)
     if args.figure_edits > 0:
-        figure = draw_figure(root, tasks[: args.figure_edits], stem.with_suffix(".png"))
+        figure = common.comparison_figure(root, tasks[: args.figure_edits], METHOD_KEYS, stem.with_suffix(".png"))
     study = root / "study_2d"
     n_study = common.write_study_items(root, tasks, study)
     inputs = (f"APAP-Bench folder `{args.bench}`" if args.bench else
@@ -114,11 +108,11 @@ def main(argv=None) -> int:
         f"- Machine: {common.machine()['processor']}, {common.machine()['cpus']} CPUs, torch {common.machine()['torch']}.",
         f"- User-study folders (ARAP vs Ours) for `experiments/user_study.py`: `{study}` ({n_study} edits).",
     ])
-    failures = [f"- {r['task']} / {r['key']}: {r.get('error')}" for r in rows if r.get("status") == "failed"]
+    failures = common.failure_lines(rows)
     sections = [("", common.markdown_table(summary, columns)), ("Notes", notes),
                 ("Ours against each row, per edit", common.markdown_table(win_rows, win_cols))]
     if failures:
-        sections.append(("Failed runs", "\n".join(failures)))
+        sections.append(("Failed runs", failures))
     if figure is not None:
         sections.append(("Figure", f"![Table 1 edits]({figure.name}): columns source, "
                          + ", ".join(common.METHODS[k].label for k in METHOD_KEYS) + ", intended shape."))
@@ -130,20 +124,6 @@ def main(argv=None) -> int:
     print(common.markdown_table(summary, columns))
     print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure else [])))
     return 0
-
-
-def draw_figure(root: Path, tasks: list, path: Path, resolution: int = 160) -> Path | None:
-    cells, labels = [], []
-    for t in tasks:
-        if not (root / t.id / "case.npz").is_file():
-            continue
-        inst = common.load_instance(root / t.id)
-        cells.append(common.comparison_row(inst, [common.load_result(root, t.id, k) for k in METHOD_KEYS], resolution))
-        labels.append(t.id.replace("_", "\n", 2))
-    if not cells:
-        return None
-    cols = ["source"] + [common.METHODS[k].label for k in METHOD_KEYS] + ["intended build(theta')"]
-    return common.save_png(path, common.label_grid(cells, cols, labels))
 
 
 if __name__ == "__main__":
