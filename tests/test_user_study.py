@@ -289,8 +289,21 @@ class Chromium:
         return r["result"].get("value")
 
     def open(self, url: str) -> None:
+        self.events = [e for e in self.events if e.get("method") != "Page.loadEventFired"]  # none left from before
         self.send("Page.navigate", {"url": url}, session=self.session)
         self.wait_for("Page.loadEventFired")
+
+    def reopen_until(self, url: str, expression: str, timeout: float = 15):
+        """Reload url until expression is truthy; its last value. Chromium commits a page's localStorage
+        writes to the browser process asynchronously, so a document loaded right after them (possibly in
+        another renderer) may read the store before they land."""
+        end = time.time() + timeout
+        while True:
+            self.open(url)
+            value = self.js(expression)
+            if value or time.time() > end:
+                return value
+            time.sleep(0.25)
 
     def click(self, selector: str) -> None:
         """A real mouse click at the centre of the element (scrolled into view first)."""
@@ -361,7 +374,9 @@ def test_click_through_in_headless_chromium(study, tmp_path):
             assert json.loads(browser.js("document.getElementById('result').value")) == data
             stored = json.loads(browser.js(f"localStorage.getItem('apap-user-study/{key['study_id']}/form{form}')"))
             assert stored["answers"] == data["answers"]
-            browser.open(url)  # a reload keeps the answers
+            restored = browser.reopen_until(url, "Object.keys(Object.fromEntries([...document.querySelectorAll("
+                                            "'input[type=radio]:checked')].map(e => [e.name, e.value]))).length")
+            assert restored == len(clicks)  # a reload keeps the answers
             restored = browser.js("Object.fromEntries([...document.querySelectorAll('input[type=radio]:checked')]"
                                   ".map(e => [e.name, e.value]))")
             assert restored == clicks and browser.js("document.getElementById('participant').value") == who
