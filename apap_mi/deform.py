@@ -12,6 +12,7 @@ Mitsuba renderer (:class:`apap_mi.render.Renderer`) and L_SDS from an image prio
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import math
 import time
@@ -451,6 +452,11 @@ def deform(
             return _deform(mesh, edit, config, out_dir, resume, progress, prior)
     finally:
         torch.set_num_threads(previous)
+        # Matplotlib's mathtext (log-axis tick labels in loss.png) raises and catches pyparsing exceptions
+        # whose tracebacks form reference cycles through the frames of _deform, pinning the Poisson
+        # system's native Cholesky factor until the next collection. Collect now, so it is freed when
+        # deform returns (and nanobind does not report it as leaked at interpreter exit).
+        gc.collect()
 
 
 def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:

@@ -27,3 +27,20 @@ def test_help_loads_no_torch_or_diffusers(command):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "HEAVY []", out[-2000:]
+
+
+def test_deform_exits_without_leaked_native_objects(tmp_path):
+    """A run with a SecondStage frees the Cholesky factor before exit: nanobind reports no leaked instance.
+
+    Writing loss.png parses mathtext tick labels, whose caught pyparsing exceptions form reference
+    cycles through deform's frames; without a collection the factor outlives the interpreter's modules."""
+    from apap_mi.commands.demo import sample_dir
+
+    sample = sample_dir()
+    args = [sys.executable, "-m", "apap_mi.cli", "deform", str(sample / "mesh.obj"), "--edit", str(sample / "edit.json"),
+            "--out", str(tmp_path / "run"), "--iters-first", "2", "--iters-second", "2", "--no-lora", "--resolution", "32",
+            "--spp", "1", "--frame-every", "1"]
+    run = subprocess.run(args, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert (tmp_path / "run" / "report.json").is_file()
+    assert "leaked" not in run.stderr, run.stderr[-3000:]
