@@ -55,6 +55,10 @@ class DeformConfig:
     most about lr per iteration), so where L_h is flat the SDS gradient moves J by up to this much
     per iteration whatever w_sds is; w_sds only reweighs L_SDS where L_h also pulls. This, more
     than w_sds, bounds how far a noisy prior can push the shape (experiments/results/sds_strength.md)."""
+    sds_t_max: float | None = None
+    """Upper end of the SDS timestep range t ~ U[t_min, t_max] (fractions of the training steps);
+    None -> the prior's own (0.98, the paper's, for both shipped priors). Lower values keep the
+    prior on fine detail: at high t it only sees a blurred silhouette of the render."""
     w_h: float = 1.0
     """Weight of the handle loss L_h."""
     w_sds: float = 1.0
@@ -127,6 +131,8 @@ class DeformConfig:
             value = getattr(self, name)
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a positive number, got {value}")
+        if self.sds_t_max is not None and not 0 < self.sds_t_max <= 1:
+            raise ValueError(f"sds_t_max must lie in (0, 1] (a fraction of the prior's timesteps), got {self.sds_t_max}")
         dim = ("2d" if mesh.is_planar else "3d") if self.dim == "auto" else self.dim
         two_d = dim == "2d"
         if self.resolution is not None:
@@ -392,6 +398,13 @@ def _run_stage(
         save_state(checkpoint, state, config)
 
 
+def sds_with_t_max(sds, t_max: float):
+    """The prior's SDS settings with the timestep range capped at ``t_max``."""
+    if not sds.t_min < t_max:
+        raise DeformError(f"sds_t_max {t_max} must exceed the prior's t_min {sds.t_min}")
+    return dataclasses.replace(sds, t_max=t_max)
+
+
 def remap_edit(edit: Edit, old_to_new: np.ndarray) -> Edit:
     """The edit on a mesh whose vertices were renumbered (``old_to_new[i] = -1``: removed)."""
     h, a = old_to_new[edit.handle_ids], old_to_new[edit.anchor_ids]
@@ -489,6 +502,8 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
         from apap_mi.prior.factory import load_prior
 
         prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
+    if config.runs_second_stage and config.sds_t_max is not None:
+        prior.sds = sds_with_t_max(prior.sds, config.sds_t_max)
     if config.resolution is None:
         size = getattr(prior, "image_size", None) if prior is not None else None
         config = dataclasses.replace(config, resolution=2 * size if size else 256)

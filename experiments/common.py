@@ -90,6 +90,9 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours_lr2_3e-4", "Ours (SecondStage lr 3e-4)", overrides=(("lr_second", 3e-4),)),
     Method("ours_lr2_1e-4", "Ours (SecondStage lr 1e-4)", overrides=(("lr_second", 1e-4),)),
     Method("ours_wsds_0.3", "Ours (w_sds 0.3)", overrides=(("w_sds", 0.3),)),
+    # Which noise levels the prior is asked about: at high t the 48 px prior sees only a blurred silhouette.
+    Method("ours_tmax_0.5", "Ours (SDS t_max 0.5)", overrides=(("sds_t_max", 0.5),)),
+    Method("ours_tmax_0.3", "Ours (SDS t_max 0.3)", overrides=(("sds_t_max", 0.3),)),
 )}
 """Every method the scripts compare, by key."""
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -141,6 +142,34 @@ def test_bad_learning_rates_are_refused():
     for bad in (dict(lr=0.0), dict(lr_second=-1e-3), dict(lr_second=float("nan"))):
         with pytest.raises(ValueError, match="must be a positive number"):
             DeformConfig(prior="none", **bad).resolved(m, e)
+
+
+def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch):
+    import apap_mi.prior.tiny as tiny
+
+    seen = []
+
+    def recording(num_train_timesteps, sds, generator):
+        t = sample_timestep(num_train_timesteps, sds, generator)
+        seen.append((t, num_train_timesteps))
+        return t
+
+    from apap_mi.prior.base import sample_timestep
+
+    monkeypatch.setattr(tiny, "sample_timestep", recording)
+    m = grid_mesh(6, jitter=0.2)
+    e = Edit([40], m.V[[40]] + [0.0, 0.1, 0.0], [3], m.V[[3]])
+    cfg = DeformConfig(iters_first=0, iters_second=40, lora=False, resolution=24, spp=1, sds_t_max=0.25)
+    prior = _tiny_prior()
+    deform(m, e, cfg, prior=prior, progress=False)
+    assert prior.sds.t_max == 0.25 and prior.sds.t_min == _tiny_prior().sds.t_min
+    t, T = np.array(seen).T
+    assert len(t) == 40 and t.max() <= round(0.25 * T[0]) and t.min() >= round(prior.sds.t_min * T[0])
+    deform(m, e, dataclasses.replace(cfg, sds_t_max=None), prior=(prior := _tiny_prior()), progress=False)
+    assert np.array(seen[40:])[:, 0].max() > 0.25 * T[0]  # the prior's own range reaches higher
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="sds_t_max must lie in"):
+            dataclasses.replace(cfg, sds_t_max=bad).resolved(m, e)
 
 
 def test_resume_reproduces_uninterrupted_run(inputs, monkeypatch):

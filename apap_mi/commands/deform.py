@@ -35,6 +35,8 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--lora-steps", type=int, help="LoRA steps (default 60 for 2D, 200 for 3D)")
     g.add_argument("--lr", type=float, help="Adam learning rate of both stages (default 1e-3)")
     g.add_argument("--lr-second", type=float, help="Adam learning rate of the SecondStage (default: --lr)")
+    g.add_argument("--sds-t-max", type=float,
+                   help="upper end of the SDS timestep range, a fraction of the prior's steps (default: 0.98)")
     g.add_argument("--w-sds", type=float)
     g.add_argument("--w-h", type=float)
     g.add_argument("--resolution", type=int, help="render resolution (default: the prior's preset)")
