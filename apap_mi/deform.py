@@ -562,8 +562,9 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
         handle_error_after=handle_error(V_np, edit.handle_ids, edit.handle_targets),
     )
     if out is not None:
+        sds = dataclasses.asdict(prior.sds) if config.runs_second_stage and hasattr(prior, "sds") else None
         outputs.write_all(out, mesh, edit, result, pictures, frames, prior_name=getattr(prior, "name", config.prior),
-                          lora_info=lora_info)
+                          lora_info=lora_info, sds=sds)
     return result
 
 

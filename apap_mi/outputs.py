@@ -161,7 +161,7 @@ def _label_columns(image: np.ndarray, names: list[str]) -> np.ndarray:
     return np.asarray(canvas, dtype=np.float32) / 255.0
 
 
-def report_dict(source: Mesh, edit, result, prior_name: str, lora_info) -> dict:
+def report_dict(source: Mesh, edit, result, prior_name: str, lora_info, sds: dict | None = None) -> dict:
     h = result.history
     last = {k: (h[k][-1] if h[k] else None) for k in ("L_h", "L_sds")}
     return {
@@ -169,6 +169,7 @@ def report_dict(source: Mesh, edit, result, prior_name: str, lora_info) -> dict:
         "mesh": {"name": source.name, "object_name": result.config.object_name, "vertices": len(source.V),
                  "faces": len(source.F), "planar": source.is_planar, "repairs": source.log},
         "prior": prior_name,
+        "sds": sds,
         "config": dataclasses.asdict(result.config),
         "seeds": {"seed": result.config.seed},
         "edit": {"handles": len(edit.handle_ids), "anchors": len(edit.anchor_ids),
@@ -184,8 +185,8 @@ def report_dict(source: Mesh, edit, result, prior_name: str, lora_info) -> dict:
 
 
 def write_all(out: Path, source: Mesh, edit, result, renderer, frames: FrameRecorder | None, prior_name: str,
-              lora_info=None, extra_results: list[tuple[str, np.ndarray]] | None = None) -> dict:
-    """Write every output file of a run; ``report.json`` last."""
+              lora_info=None, extra_results: list[tuple[str, np.ndarray]] | None = None, sds: dict | None = None) -> dict:
+    """Write every output file of a run; ``report.json`` last. ``sds``: the prior's SDS settings, when used."""
     save_obj(result.mesh, out / "deformed.obj")
     if renderer is not None:
         results = [("APAP", result.mesh.V)] + list(extra_results or [])
@@ -194,6 +195,6 @@ def write_all(out: Path, source: Mesh, edit, result, renderer, frames: FrameReco
             write_gif(frames.frames(), out / "optim.gif")
     if result.history["L_h"]:
         loss_plot(result.history, out / "loss.png")
-    report = report_dict(source, edit, result, prior_name, lora_info)
+    report = report_dict(source, edit, result, prior_name, lora_info, sds)
     atomic_write_json(out / "report.json", report)
     return report

@@ -72,6 +72,7 @@ def test_api_embedded_prior_with_lora_cache(inputs):
     r = deform(m, e, cfg, out_dir=d / "tiny", prior=_tiny_prior(), progress=False)
     rep = _check_report(d / "tiny", 4, 4, "tiny")
     assert rep["lora"]["status"] == "trained" and (d / "tiny" / "lora").is_dir()
+    assert rep["sds"] == dataclasses.asdict(_tiny_prior().sds)  # the settings SDS ran with
     # second stage actually evaluated SDS (non-zero) and stayed finite
     L_sds = np.asarray(r.history["L_sds"])[np.asarray(r.history["stage"]) == 2]
     assert np.all(np.isfinite(L_sds)) and np.any(L_sds != 0)
