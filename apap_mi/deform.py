@@ -16,6 +16,7 @@ import gc
 import json
 import math
 import time
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ from apap_mi.edit import Edit
 from apap_mi.geometry.mesh import Mesh, drop_small_components
 from apap_mi.geometry.operators import jacobians
 from apap_mi.geometry.poisson import PoissonSystem
-from apap_mi.options import INITS, PRIORS, STAGES
+from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
 
 
 
@@ -55,6 +56,11 @@ class DeformConfig:
     most about lr per iteration), so where L_h is flat the SDS gradient moves J by up to this much
     per iteration whatever w_sds is; w_sds only reweighs L_SDS where L_h also pulls. This, more
     than w_sds, bounds how far a noisy prior can push the shape (experiments/results/sds_strength.md)."""
+    look: str = "unlit"
+    """Look of the renders the prior sees (and of the pictures): 'unlit' (the paper's: the texture or
+    vertex colours, no shading) or 'shaded' (diffuse, a key light and a dim environment). Unlit, a 3D
+    mesh with neither texture nor vertex colours is a flat grey silhouette, so the prior sees
+    nothing of its shape inside the outline; 'shaded' shows it."""
     sds_t_max: float | None = None
     """Upper end of the SDS timestep range t ~ U[t_min, t_max] (fractions of the training steps);
     None -> the prior's own (0.98, the paper's, for both shipped priors). Lower values keep the
@@ -131,6 +137,8 @@ class DeformConfig:
             value = getattr(self, name)
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a positive number, got {value}")
+        if self.look not in LOOKS:
+            raise ValueError(f"look must be one of {LOOKS}, got {self.look!r}")
         if self.sds_t_max is not None and not 0 < self.sds_t_max <= 1:
             raise ValueError(f"sds_t_max must lie in (0, 1] (a fraction of the prior's timesteps), got {self.sds_t_max}")
         dim = ("2d" if mesh.is_planar else "3d") if self.dim == "auto" else self.dim
@@ -511,12 +519,18 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
     if out is not None or config.runs_second_stage:
         from apap_mi.render import Renderer
 
+        if config.look == "unlit" and config.dim == "3d" and mesh.texture is None and mesh.colors is None:
+            warnings.warn(f"mesh '{mesh.name}' has neither a texture nor vertex colours: its unlit renders are flat "
+                          "silhouettes, so the prior sees nothing of its shape inside the outline; consider "
+                          "look='shaded' (--look shaded)", stacklevel=3)
         renderer = Renderer(mesh, views=config.dim, resolution=config.resolution, spp=config.spp,
-                            look="unlit", variant=config.variant)
+                            look=config.look, variant=config.variant)
         pictures = renderer
         if out is not None and config.picture_resolution > config.resolution:
-            pictures = Renderer(mesh, views=config.dim, resolution=config.picture_resolution, spp=max(config.spp, 4),
-                                look="unlit", variant=config.variant)
+            # the shaded look's key light is sampled: more samples keep the pictures from looking grainy
+            pictures = Renderer(mesh, views=config.dim, resolution=config.picture_resolution,
+                                spp=max(config.spp, 16 if config.look == "shaded" else 4), look=config.look,
+                                variant=config.variant)
 
     lora_info = None
     if config.runs_second_stage and config.lora:
@@ -592,6 +606,8 @@ def _instance_adaptation(prior, renderer, mesh: Mesh, config: DeformConfig, out:
     cache = out / "lora" if out is not None else None
     key = {"prior": prior.name, "steps": config.lora_steps, "seed": config.seed, "dim": config.dim,
            "resolution": config.resolution, "model": config.model, "object_name": config.object_name}
+    if config.look != "unlit":  # the renders it trains on (keys of unlit runs stay as before)
+        key["look"] = config.look
     if cache is not None and (cache / "apap_mi_cache.json").is_file():
         if json.loads((cache / "apap_mi_cache.json").read_text()) == key:
             prior.load_adapter(cache)

@@ -6,3 +6,5 @@ INITS = ("lh", "arap", "poisson")
 """FirstStage variants of Table 1: optimise L_h, the ARAP result, a Poisson solve with hard handles."""
 STAGES = ("both", "first", "second")
 """Which stages of Alg. 1 run: both, FirstStage only (L_h only), SecondStage only."""
+LOOKS = ("unlit", "shaded")
+"""Looks of the differentiable renders: texture/vertex colour only (the paper's), or diffuse shading."""

@@ -244,6 +244,41 @@ def test_3d_mesh_uses_four_views():
     assert r.config.dim == "3d" and r.config.region_handles is False
 
 
+def test_shaded_look_shows_the_prior_the_shape_of_a_plain_mesh(tmp_path):
+    """A 3D mesh with neither texture nor colours: unlit, the prior gets one flat colour inside the
+    outline (and a warning says so); shaded, the colour varies with the surface's orientation."""
+    import warnings
+
+    m = sphere_mesh(1)
+    e = Edit([0], m.V[[0]] + [0.0, 0.1, 0.0], [30], m.V[[30]])
+    spread = {}
+    for look in ("unlit", "shaded"):
+        prior = _tiny_prior()
+        seen = []
+        real = prior.sds_loss
+
+        def recording(images, generator=None, _real=real, _seen=seen):
+            _seen.append(images.detach().clone())
+            return _real(images, generator)
+
+        prior.sds_loss = recording
+        cfg = DeformConfig(iters_first=0, iters_second=2, lora_steps=1, resolution=32, spp=2, look=look,
+                           picture_resolution=32, frame_every=0)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            deform(m, e, cfg, prior=prior, out_dir=tmp_path / look, progress=False)
+        flat = [w for w in caught if "flat silhouettes" in str(w.message)]
+        assert len(flat) == (1 if look == "unlit" else 0)
+        img = seen[0][0]  # (3, H, W) in [0, 1] or [-1, 1]: the centre of the frame shows the mesh
+        centre = img[:, 12:20, 12:20].reshape(3, -1)
+        spread[look] = float((centre.max(dim=1).values - centre.min(dim=1).values).max())
+        rep = json.loads((tmp_path / look / "report.json").read_text())
+        assert rep["config"]["look"] == look and rep["lora"].get("look", "unlit") == look
+    assert spread["unlit"] < 1e-3 < 0.05 < spread["shaded"]
+    with pytest.raises(ValueError, match="look must be one of"):
+        DeformConfig(prior="none", look="pbr").resolved(m, e)
+
+
 def test_cli_resume_from_folder_alone(inputs, monkeypatch):
     m, e, d = inputs
     out = d / "cli_resume"

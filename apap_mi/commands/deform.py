@@ -21,7 +21,7 @@ def add_parser(sub) -> None:
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    from apap_mi.options import INITS, PRIORS, STAGES
+    from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
 
     g = p.add_argument_group("optimisation (defaults: the paper's)")
     g.add_argument("--prior", choices=PRIORS, default="tiny", help="image prior (default: the embedded 'tiny')")
@@ -39,6 +39,8 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                    help="upper end of the SDS timestep range, a fraction of the prior's steps (default: 0.98)")
     g.add_argument("--w-sds", type=float)
     g.add_argument("--w-h", type=float)
+    g.add_argument("--look", choices=LOOKS, default="unlit",
+                   help="renders the prior sees: 'unlit' (the paper's) or 'shaded' (for meshes without texture)")
     g.add_argument("--resolution", type=int, help="render resolution (default: the prior's preset)")
     g.add_argument("--spp", type=int)
     g.add_argument("--seed", type=int)

@@ -40,9 +40,9 @@ import torch
 
 import apap_mi  # noqa: F401  (selects libLLVM before drjit is imported)
 from apap_mi.geometry.mesh import Mesh
+from apap_mi.options import LOOKS
 from apap_mi.render.cameras import FOV_X_DEG, Views, project, rig_views
 
-LOOKS = ("unlit", "shaded")
 PROJECTIVE_INTEGRATORS = ("prb_projective", "direct_projective")
 PLAIN_INTEGRATORS = ("direct", "prb")  # interior gradients only (no silhouettes): for comparisons
 DEFAULT_INTEGRATOR = "direct_projective"
