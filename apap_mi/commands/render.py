@@ -20,7 +20,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("mesh", type=Path, help="mesh file (OBJ/PLY/OFF/GLB); normalised to the unit cube")
     p.add_argument("--scene", default=None,
                    help="template path or name in scenes/ (2d, 3d_four_view, pbr_compare); "
-                        "default: 2d for a planar mesh, else 3d_four_view")
+                        "default: 2d for a planar mesh, else 3d_four_view (unlit, as the prior sees it: "
+                        "a mesh without texture shows as a flat silhouette; pbr_compare shades it)")
     p.add_argument("--views", type=int, default=None,
                    help="turntable of N views about the y axis from the template's first camera "
                         "(default: every camera of the template)")
