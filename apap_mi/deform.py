@@ -11,6 +11,7 @@ Mitsuba renderer (:class:`apap_mi.render.Renderer`) and L_SDS from an image prio
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import gc
 import json
@@ -511,6 +512,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
 
         prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
     if config.runs_second_stage and config.sds_t_max is not None:
+        prior = copy.copy(prior)  # the caller's prior keeps its own settings (the copy shares the weights)
         prior.sds = sds_with_t_max(prior.sds, config.sds_t_max)
     if config.resolution is None:
         size = getattr(prior, "image_size", None) if prior is not None else None

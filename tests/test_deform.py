@@ -145,7 +145,7 @@ def test_bad_learning_rates_are_refused():
             DeformConfig(prior="none", **bad).resolved(m, e)
 
 
-def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch):
+def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch, tmp_path):
     import apap_mi.prior.tiny as tiny
 
     seen = []
@@ -162,11 +162,14 @@ def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch):
     e = Edit([40], m.V[[40]] + [0.0, 0.1, 0.0], [3], m.V[[3]])
     cfg = DeformConfig(iters_first=0, iters_second=40, lora=False, resolution=24, spp=1, sds_t_max=0.25)
     prior = _tiny_prior()
-    deform(m, e, cfg, prior=prior, progress=False)
-    assert prior.sds.t_max == 0.25 and prior.sds.t_min == _tiny_prior().sds.t_min
+    own = dataclasses.replace(prior.sds)
+    r = deform(m, e, cfg, out_dir=tmp_path / "capped", prior=prior, progress=False)
+    assert prior.sds == own  # the caller's prior is left as it was
     t, T = np.array(seen).T
-    assert len(t) == 40 and t.max() <= round(0.25 * T[0]) and t.min() >= round(prior.sds.t_min * T[0])
-    deform(m, e, dataclasses.replace(cfg, sds_t_max=None), prior=(prior := _tiny_prior()), progress=False)
+    assert len(t) == 40 and t.max() <= round(0.25 * T[0]) and t.min() >= round(own.t_min * T[0])
+    assert json.loads((tmp_path / "capped" / "report.json").read_text())["sds"] == {**dataclasses.asdict(own), "t_max": 0.25}
+    assert r.config.sds_t_max == 0.25
+    deform(m, e, dataclasses.replace(cfg, sds_t_max=None), prior=prior, progress=False)
     assert np.array(seen[40:])[:, 0].max() > 0.25 * T[0]  # the prior's own range reaches higher
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="sds_t_max must lie in"):
