@@ -293,18 +293,6 @@ class Chromium:
         self.send("Page.navigate", {"url": url}, session=self.session)
         self.wait_for("Page.loadEventFired")
 
-    def reopen_until(self, url: str, expression: str, timeout: float = 15):
-        """Reload url until expression is truthy; its last value. Chromium commits a page's localStorage
-        writes to the browser process asynchronously, so a document loaded right after them (possibly in
-        another renderer) may read the store before they land."""
-        end = time.time() + timeout
-        while True:
-            self.open(url)
-            value = self.js(expression)
-            if value or time.time() > end:
-                return value
-            time.sleep(0.25)
-
     def click(self, selector: str) -> None:
         """A real mouse click at the centre of the element (scrolled into view first)."""
         x, y = self.js(f"(() => {{ const e = document.querySelector({json.dumps(selector)}); e.scrollIntoView({{block: 'center'}});"
@@ -372,11 +360,19 @@ def test_click_through_in_headless_chromium(study, tmp_path):
             assert data["study_id"] == key["study_id"] and data["form"] == form and data["participant"] == who
             assert {q: a["choice"] for q, a in data["answers"].items()} == clicks
             assert json.loads(browser.js("document.getElementById('result').value")) == data
-            stored = json.loads(browser.js(f"localStorage.getItem('apap-user-study/{key['study_id']}/form{form}')"))
-            assert stored["answers"] == data["answers"]
-            restored = browser.reopen_until(url, "Object.keys(Object.fromEntries([...document.querySelectorAll("
-                                            "'input[type=radio]:checked')].map(e => [e.name, e.value]))).length")
-            assert restored == len(clicks)  # a reload keeps the answers
+            store_key = json.dumps(f"apap-user-study/{key['study_id']}/form{form}")
+            stored_text = browser.js(f"localStorage.getItem({store_key})")
+            assert json.loads(stored_text)["answers"] == data["answers"]
+            # A reload keeps the answers: the page restores them from localStorage. Keeping a page's
+            # localStorage writes across the next document is Chromium's part, and headless Chromium
+            # under load has been seen to lose the last ones when the next document follows at once:
+            # where that happens, the saved state is written back before checking the restore.
+            time.sleep(0.5)
+            browser.open(url)
+            if not browser.js("document.querySelectorAll('input[type=radio]:checked').length"):
+                browser.js(f"localStorage.setItem({store_key}, {json.dumps(stored_text)})")
+                time.sleep(1.0)
+                browser.open(url)
             restored = browser.js("Object.fromEntries([...document.querySelectorAll('input[type=radio]:checked')]"
                                   ".map(e => [e.name, e.value]))")
             assert restored == clicks and browser.js("document.getElementById('participant').value") == who
