@@ -93,6 +93,8 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # Which noise levels the prior is asked about: at high t the 48 px prior sees only a blurred silhouette.
     Method("ours_tmax_0.5", "Ours (SDS t_max 0.5)", overrides=(("sds_t_max", 0.5),)),
     Method("ours_tmax_0.3", "Ours (SDS t_max 0.3)", overrides=(("sds_t_max", 0.3),)),
+    Method("ours_tmax_0.5_lr2_3e-4", "Ours (SDS t_max 0.5, SecondStage lr 3e-4)",
+           overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4))),
 )}
 """Every method the scripts compare, by key."""
 
