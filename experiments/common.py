@@ -93,7 +93,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # Which noise levels the prior is asked about: at high t the 48 px prior sees only a blurred silhouette.
     Method("ours_tmax_0.5", "Ours (SDS t_max 0.5)", overrides=(("sds_t_max", 0.5),)),
     Method("ours_tmax_0.3", "Ours (SDS t_max 0.3)", overrides=(("sds_t_max", 0.3),)),
-    Method("ours_tmax_0.5_lr2_3e-4", "Ours (SDS t_max 0.5, SecondStage lr 3e-4)",
+    Method("ours_tmax_0.5_lr2_3e-4", "Ours (t_max 0.5, lr2 3e-4)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4))),
 )}
 """Every method the scripts compare, by key."""
@@ -868,7 +868,8 @@ def summarise(rows: list[dict], keys: list[str], metrics: list[str]) -> list[dic
     for k in keys:
         mine = [r for r in rows if r["key"] == k]
         ok = [r for r in mine if r.get("status") == "ok"]
-        s = {"key": k, "label": ok[0]["label"] if ok else (METHODS[k].label if k in METHODS else k),
+        # a method's name comes from the registry (the one place for it), a reference row's from its metrics
+        s = {"key": k, "label": METHODS[k].label if k in METHODS else (ok[0]["label"] if ok else k),
              "n": len(ok), "failed": sum(r.get("status") == "failed" for r in mine),
              "missing": sum(r.get("status") == "missing" for r in mine)}
         for m in metrics:
