@@ -84,7 +84,10 @@ def test_summary_wins_and_tables(tmp_path):
             for i, (a, b) in enumerate([(1.0, 2.0), (3.0, 3.0), (5.0, 4.0), (2.0, 6.0)])
             for k, v in (("ours", a), ("arap", b))]
     rows.append({"task": "e4", "key": "ours", "status": "failed", "error": "boom"})
-    s = {r["key"]: r for r in common.summarise(rows, ["ours", "arap"], ["m"])}
+    rows.append({"task": "e0", "key": "reference", "status": "ok", "label": "Reference row", "m": 0.0})
+    s = {r["key"]: r for r in common.summarise(rows, ["ours", "arap", "reference"], ["m"])}
+    assert s["ours"]["label"] == common.METHODS["ours"].label and s["reference"]["label"] == "Reference row"
+    del s["reference"]
     vals = np.array([1.0, 3.0, 5.0, 2.0])
     assert s["ours"]["n"] == 4 and s["ours"]["failed"] == 1
     assert s["ours"]["m"] == pytest.approx(vals.mean())
@@ -96,7 +99,7 @@ def test_summary_wins_and_tables(tmp_path):
     written = common.write_report(tmp_path / "t", "T", [("", common.markdown_table(summary, cols))], {"s": summary},
                                   summary, cols)
     md = (tmp_path / "t.md").read_text()
-    assert "| ours | 2.75 ± 0.85 |" in md and md.startswith("# T")
+    assert "| Ours | 2.75 ± 0.85 |" in md and md.startswith("# T")  # a method's name from the registry
     assert json.loads((tmp_path / "t.json").read_text())["s"][1]["m"] == pytest.approx(3.75)
     assert (tmp_path / "t.csv").read_text().splitlines()[0] == "label,m" and len(written) == 3
 
