@@ -521,7 +521,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
     if out is not None or config.runs_second_stage:
         from apap_mi.render import Renderer
 
-        if config.look == "unlit" and config.dim == "3d" and mesh.texture is None and mesh.colors is None:
+        if config.look == "unlit" and config.dim == "3d" and not mesh.has_texture and mesh.colors is None:
             warnings.warn(f"mesh '{mesh.name}' has neither a texture nor vertex colours: its unlit renders are flat "
                           "silhouettes, so the prior sees nothing of its shape inside the outline; consider "
                           "look='shaded' (--look shaded)", stacklevel=3)

@@ -15,8 +15,8 @@ APAP-Synth edits have a known plausible answer build(θ'), so plausibility is me
     python experiments/synth_plausibility.py --split validation --edits-2d 6 --edits-3d 3 --name sds_strength \
         --methods ours ours_lr2_3e-4 ours_wsds_0.3 ours_tmax_0.5 ours_tmax_0.3 ours_tmax_0.5_lr2_3e-4 lh_only arap --jobs 2
 
-    # the table in results/ (the paper's settings and SDS t_max 0.5, chosen on the validation edits)
-    python experiments/synth_plausibility.py --methods ours ours_tmax_0.5 lh_only arap --jobs 2
+    # the table in results/ (the paper's settings and two chosen on the validation edits)
+    python experiments/synth_plausibility.py --methods ours ours_tmax_0.5 ours_tmax_0.5_lr2_3e-4 lh_only arap --jobs 2
 
 Writes ``NAME.{md,csv,json}`` and ``NAME_{2d,3d}.png`` into ``--out`` (NAME: synth_plausibility): per
 dimension a table of means, and per metric on how many edits each Alg. 1 method with SDS beats each

@@ -147,6 +147,7 @@ def test_bad_learning_rates_are_refused():
 
 def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch, tmp_path):
     import apap_mi.prior.tiny as tiny
+    from apap_mi.prior.base import sample_timestep
 
     seen = []
 
@@ -154,8 +155,6 @@ def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch, tmp_path):
         t = sample_timestep(num_train_timesteps, sds, generator)
         seen.append((t, num_train_timesteps))
         return t
-
-    from apap_mi.prior.base import sample_timestep
 
     monkeypatch.setattr(tiny, "sample_timestep", recording)
     m = grid_mesh(6, jitter=0.2)
