@@ -13,6 +13,8 @@ import re
 import sys
 from collections.abc import Iterable, MutableMapping
 
+from apap_mi.errors import UserError
+
 MIN_LLVM_MAJOR = 16
 ENV_VAR = "DRJIT_LIBLLVM_PATH"
 DEFAULT_DIRS = (
@@ -32,7 +34,7 @@ INSTALL_HINT = (
 ).format(min=MIN_LLVM_MAJOR, env=ENV_VAR)
 
 
-class LLVMNotFoundError(ImportError):
+class LLVMNotFoundError(UserError, ImportError):
     """No libLLVM usable by Dr.Jit was found on this system."""
 
 
@@ -73,6 +75,8 @@ def configure_libllvm(
     :class:`LLVMNotFoundError` with installation instructions on Linux when none is found.
     """
     if environ.get(ENV_VAR):
+        if not os.path.isfile(environ[ENV_VAR]):
+            raise LLVMNotFoundError(f"{ENV_VAR}={environ[ENV_VAR]} is not a file. " + INSTALL_HINT)
         return environ[ENV_VAR]
     if not platform.startswith("linux"):
         return None
@@ -81,3 +85,12 @@ def configure_libllvm(
         raise LLVMNotFoundError(INSTALL_HINT)
     environ[ENV_VAR] = path
     return path
+
+
+def require_libllvm() -> None:
+    """Raise :class:`LLVMNotFoundError` (with instructions) before Dr.Jit's LLVM backend is first used.
+
+    ``import apap_mi`` configures the library quietly, so that commands needing no renderer run and the
+    command line reports a missing LLVM as one line; this is where the absence surfaces.
+    """
+    configure_libllvm()

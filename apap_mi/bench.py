@@ -22,6 +22,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
+from apap_mi.errors import UserError
 
 HANDLES_FILE = "user_single_keypoints.txt"
 ANCHORS_FILE = "constraint_single_keypoints.txt"
@@ -29,7 +30,7 @@ KEYPOINT_DIRS = ("keypoints", "keypoints_legacy")
 """Folder names that hold the edits of an object, in the order they are looked for."""
 
 
-class BenchError(ValueError):
+class BenchError(UserError, ValueError):
     """A benchmark folder that does not follow the layout; the message names the file and the fix."""
 
 

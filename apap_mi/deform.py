@@ -15,7 +15,6 @@ import copy
 import dataclasses
 import gc
 import json
-import math
 import time
 import warnings
 from collections import defaultdict
@@ -25,152 +24,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from apap_mi.config import DeformConfig  # noqa: F401  (part of this module's API: deform(mesh, edit, DeformConfig(...)))
 from apap_mi.edit import Edit
+from apap_mi.errors import UserError
 from apap_mi.geometry.mesh import Mesh, drop_small_components
 from apap_mi.geometry.operators import jacobians
 from apap_mi.geometry.poisson import PoissonSystem
-from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
 
 
 
-class DeformError(RuntimeError):
+class DeformError(UserError, RuntimeError):
     """The optimisation cannot go on (non-finite values, bad configuration); the message says why."""
-
-
-@dataclass
-class DeformConfig:
-    """Settings of Alg. 1. Defaults are the paper's (supplementary Sec. B) unless stated."""
-
-    prior: str = "tiny"
-    """Image prior for L_SDS: 'tiny' (embedded DDPM shipped with the package), 'sd' (Stable Diffusion
-    2.1-base + LoRA, the paper's) or 'none' (L_h only: the SecondStage is skipped)."""
-    dim: str = "auto"
-    """'2d' (one front view), '3d' (four canonical views) or 'auto' (planar mesh -> 2d)."""
-    iters_first: int = 300
-    """M: FirstStage iterations of L_h."""
-    iters_second: int | None = None
-    """N: SecondStage iterations of L_h + L_SDS; None -> 700 for 2D, 1000 for 3D."""
-    lr: float = 1e-3
-    """Adam learning rate on J in both stages (the paper's), unless ``lr_second`` is set."""
-    lr_second: float | None = None
-    """Adam learning rate of the SecondStage; None -> ``lr``. Adam normalises each entry's step (at
-    most about lr per iteration), so where L_h is flat the SDS gradient moves J by up to this much
-    per iteration whatever w_sds is; w_sds only reweighs L_SDS where L_h also pulls. This, more
-    than w_sds, bounds how far a noisy prior can push the shape (experiments/results/sds_strength.md)."""
-    look: str = "unlit"
-    """Look of the renders the prior sees (and of the pictures): 'unlit' (the paper's: the texture or
-    vertex colours, no shading) or 'shaded' (diffuse, a key light and a dim environment). Unlit, a 3D
-    mesh with neither texture nor vertex colours is a flat grey silhouette, so the prior sees
-    nothing of its shape inside the outline; 'shaded' shows it."""
-    sds_t_max: float | None = None
-    """Upper end of the SDS timestep range t ~ U[t_min, t_max] (fractions of the training steps);
-    None -> the prior's own (0.98, the paper's, for both shipped priors). Lower values keep the
-    prior on fine detail: at high t it only sees a blurred silhouette of the render."""
-    w_h: float = 1.0
-    """Weight of the handle loss L_h."""
-    w_sds: float = 1.0
-    """Weight of L_SDS."""
-    anchor_weight: float = 1.0
-    """lambda of Eqn. 3 (the official code's constraint weight)."""
-    region_radius: float | None = None
-    """r of region handles/anchors in normalised units; None -> the edit's (0.01 by default)."""
-    region_handles: bool | None = None
-    """Grow handles into regions of radius r; None -> True for 2D, False for 3D (as the paper)."""
-    region_anchors: bool = True
-    """Grow anchors into regions of radius r (the paper does, in 2D and 3D)."""
-    init: str = "lh"
-    """FirstStage variant (Table 1): 'lh' (optimise L_h), 'arap' (ARAP result) or 'poisson'
-    (Poisson solve with the handles as hard constraints)."""
-    stages: str = "both"
-    """'both' (Alg. 1), 'first' (L_h only) or 'second' (SecondStage from J_0)."""
-    lora: bool = True
-    """Instance adaptation of the prior with LoRA on renders of the source (Sec. 3.2)."""
-    lora_steps: int | None = None
-    """LoRA steps; None -> 60 for 2D, 200 for 3D (the paper's)."""
-    resolution: int | None = None
-    """Render resolution; None -> the prior's preset: 512 for 'sd' (the paper's), twice the embedded
-    prior's working size for 'tiny' (a 48 px model gets 96 px renders, resized down with
-    antialiasing: a CPU preset, as the model works at low resolution), 256 for 'none' (pictures only)."""
-    spp: int = 4
-    """Samples per pixel of the differentiable renders (anti-aliasing)."""
-    seed: int = 0
-    """Seed of every random choice (views, backgrounds, timesteps, noise, render samples)."""
-    model: str | None = None
-    """Stable Diffusion model id or local diffusers directory (prior 'sd')."""
-    object_name: str | None = None
-    """Object name for the prompt / class of the prior; None -> the mesh's metadata."""
-    device: str = "cpu"
-    """Torch device of J, the solve's outputs and the prior; 'cuda' also selects cuda_ad_rgb."""
-    variant: str | None = None
-    """Mitsuba variant; None -> llvm_ad_rgb on CPU, cuda_ad_rgb on CUDA."""
-    checkpoint_every: int = 50
-    """Write state.pt every this many iterations (and at the end of each stage)."""
-    frame_every: int = 10
-    """Keep a frame for optim.gif every this many iterations (0: no animation)."""
-    picture_resolution: int = 256
-    """Resolution of summary.png and optim.gif frames (at least the optimiser's own)."""
-    drop_floating: bool = False
-    """Drop connected components that hold no anchor instead of stopping with an error."""
-    torch_threads: int | None = None
-    """Torch intra-op threads during the run; None -> 1 with the embedded prior (its small kernels gain
-    nothing from more threads, and under load two threads made each SDS step 10-30x slower),
-    torch's own setting otherwise."""
-    deterministic: bool = False
-    """Run Dr.Jit on one thread so the render gradients (float atomics) always sum in the same order:
-    runs are then bitwise reproducible and --resume continues to exactly the uninterrupted result.
-    Off by default: with several threads results agree only to ~1e-7 per gradient, which Adam can
-    amplify on near-zero components, and one thread renders about half as fast on two cores."""
-
-    def resolved(self, mesh: Mesh, edit: Edit) -> "DeformConfig":
-        """A copy with every None replaced by its documented default for this mesh and edit."""
-        if self.prior not in PRIORS:
-            raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")
-        if self.init not in INITS:
-            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        if self.stages not in STAGES:
-            raise ValueError(f"stages must be one of {STAGES}, got {self.stages!r}")
-        if self.dim not in ("auto", "2d", "3d"):
-            raise ValueError(f"dim must be 'auto', '2d' or '3d', got {self.dim!r}")
-        for name in ("iters_first", "checkpoint_every", "frame_every", "spp"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("lr", "lr_second"):
-            value = getattr(self, name)
-            if value is not None and not (value > 0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be a positive number, got {value}")
-        if self.look not in LOOKS:
-            raise ValueError(f"look must be one of {LOOKS}, got {self.look!r}")
-        if self.sds_t_max is not None and not 0 < self.sds_t_max <= 1:
-            raise ValueError(f"sds_t_max must lie in (0, 1] (a fraction of the prior's timesteps), got {self.sds_t_max}")
-        dim = ("2d" if mesh.is_planar else "3d") if self.dim == "auto" else self.dim
-        two_d = dim == "2d"
-        if self.resolution is not None:
-            resolution = self.resolution
-        elif self.prior == "sd":
-            resolution = 512
-        elif self.prior == "tiny":
-            resolution = None  # twice the loaded model's image_size, set once the prior is loaded
-        else:
-            resolution = 256
-        return dataclasses.replace(
-            self,
-            dim=dim,
-            iters_second=self.iters_second if self.iters_second is not None else (700 if two_d else 1000),
-            region_radius=self.region_radius if self.region_radius is not None else edit.region_radius,
-            region_handles=self.region_handles if self.region_handles is not None else two_d,
-            lora_steps=self.lora_steps if self.lora_steps is not None else (60 if two_d else 200),
-            resolution=resolution,
-            variant=self.variant or ("cuda_ad_rgb" if str(self.device).startswith("cuda") else "llvm_ad_rgb"),
-            object_name=self.object_name or mesh.object_name or mesh.name,
-        )
-
-    @property
-    def runs_second_stage(self) -> bool:
-        return self.stages in ("both", "second") and self.prior != "none"
-
-    @property
-    def runs_first_stage(self) -> bool:
-        return self.stages in ("both", "first") or self.prior == "none"
 
 
 @dataclass
@@ -344,7 +208,7 @@ def _run_stage(
     progress: bool,
 ) -> None:
     """Run (the rest of) one stage of Alg. 1, updating ``state`` in place."""
-    from tqdm.auto import tqdm
+    from apap_mi.progress import progress_bar
 
     h_ids, T_h, T_a = edit_t
     J = state.J.detach().clone().requires_grad_(True)
@@ -358,7 +222,8 @@ def _run_stage(
         if k != "total":
             timer.seconds[k] = v
     t0 = time.perf_counter() - state.seconds.get(f"stage{stage}", {}).get("total", 0.0)
-    bar = tqdm(range(start, iterations), desc=f"stage {stage}", disable=not progress, initial=start, total=iterations, leave=True)
+    bar = progress_bar(range(start, iterations), desc=f"stage {stage}", disable=not progress, initial=start,
+                       total=iterations, leave=True)
     stepped = False
     it = start
 
@@ -388,7 +253,7 @@ def _run_stage(
             l_h, l_sds = float(L_h.detach()), float(L_sds.detach())
             state.history["L_h"].append(l_h)
             state.history["L_sds"].append(l_sds)
-            bar.set_postfix(L_h=f"{l_h:.2e}", SDS=f"{l_sds:.2e}")
+            bar.set_postfix(L_h=f"{l_h:.2e}", SDS=f"{l_sds:.2e}", refresh=False)
             if frame_hook is not None and config.frame_every and (it + 1) % config.frame_every == 0:
                 frame_hook(stage, it + 1, V.detach())
             if checkpoint is not None and config.checkpoint_every and (it + 1) % config.checkpoint_every == 0:
@@ -492,11 +357,8 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
     device = torch.device(config.device)
     out = Path(out_dir) if out_dir is not None else None
     checkpoint = out / "state.pt" if out is not None else None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        outputs.remove_previous_outputs(out, keep_state=resume)
-        if resume and not checkpoint.exists():
-            raise DeformError(f"--resume: {checkpoint} not found; start the run without --resume")
+    if resume and (checkpoint is None or not checkpoint.exists()):
+        raise DeformError(f"--resume: {checkpoint} not found; start the run without --resume")
 
     system = PoissonSystem(mesh.V, mesh.F, edit_used.anchor_ids, anchor_weight=config.anchor_weight,
                            planar=config.dim == "2d" and mesh.is_planar, device=device)
@@ -517,8 +379,11 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
     if config.resolution is None:
         size = getattr(prior, "image_size", None) if prior is not None else None
         config = dataclasses.replace(config, resolution=2 * size if size else 256)
-    renderer = pictures = None
-    if out is not None or config.runs_second_stage:
+    if out is not None:  # only now: a bad mesh, edit or model must not cost the previous run's files
+        out.mkdir(parents=True, exist_ok=True)
+        outputs.remove_previous_outputs(out, keep_state=resume)
+    renderer = pictures = None  # renderer: what the prior sees, in config.look; pictures: summary.png, optim.gif
+    if config.runs_second_stage:
         from apap_mi.render import Renderer
 
         if config.look == "unlit" and config.dim == "3d" and not mesh.has_texture and mesh.colors is None:
@@ -527,12 +392,13 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
                           "look='shaded' (--look shaded)", stacklevel=3)
         renderer = Renderer(mesh, views=config.dim, resolution=config.resolution, spp=config.spp,
                             look=config.look, variant=config.variant)
-        pictures = renderer
-        if out is not None and config.picture_resolution > config.resolution:
-            # the shaded look's key light is sampled: more samples keep the pictures from looking grainy
-            pictures = Renderer(mesh, views=config.dim, resolution=config.picture_resolution,
-                                spp=max(config.spp, 16 if config.look == "shaded" else 4), look=config.look,
-                                variant=config.variant)
+    if out is not None:
+        look = outputs.picture_look(mesh, config.look, config.dim)
+        if renderer is not None and renderer.look == look and config.picture_resolution <= config.resolution:
+            pictures = renderer
+        else:
+            pictures = outputs.picture_renderer(mesh, config.dim, max(config.picture_resolution, config.resolution),
+                                                look=look, spp=config.spp, variant=config.variant)
 
     lora_info = None
     if config.runs_second_stage and config.lora:
@@ -564,9 +430,10 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
 
     with torch.no_grad():
         V = system.solve(state.J, T_a)
-    if not torch.isfinite(V).all():
-        raise DeformError("the final solve produced NaN/Inf vertices")
     V_np = V.cpu().numpy()
+    from apap_mi.checks import check_deformed
+
+    check_deformed(mesh.V, V_np, what="the deformation")  # finite and of a sane size, before write_all
     result = Result(
         mesh=mesh.with_vertices(V_np),
         J=state.J,

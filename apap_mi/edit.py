@@ -25,12 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from apap_mi.geometry.mesh import Mesh
+from apap_mi.errors import UserError, readable_file
 
 DEFAULT_REGION_RADIUS = 0.01
 """r of the supplementary: region handles/anchors gather the vertices within this radius (normalised units)."""
 
 
-class EditError(ValueError):
+class EditError(UserError, ValueError):
     """An edit instruction that cannot be applied; the message says why."""
 
 
@@ -143,8 +144,7 @@ def _grow(V, ids, targets, r, exclude):
 
 
 def _read_keypoint_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    if not path.is_file():
-        raise FileNotFoundError(f"keypoint file not found: {path}")
+    readable_file(path, "keypoint file")
     ids, xyz = [], []
     for n, line in enumerate(path.read_text().splitlines(), start=1):
         parts = line.split()
@@ -224,8 +224,7 @@ def edit_from_dict(data: dict, mesh: Mesh, where: str = "edit") -> Edit:
 def read_edit_json(path: str | os.PathLike, mesh: Mesh) -> Edit:
     """Read an edit JSON file (see the module docstring)."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"edit file not found: {path}")
+    readable_file(path, "edit file")
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:

@@ -12,6 +12,7 @@ import io
 import json
 import platform
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,8 +20,12 @@ import torch
 from apap_mi.fileio import atomic_write_bytes
 from apap_mi.geometry.mesh import Mesh, save_obj
 
+if TYPE_CHECKING:
+    from apap_mi.config import DeformConfig
+
 OUTPUT_FILES = ("report.json", "deformed.obj", "deformed.mtl", "deformed_texture.png", "summary.png", "optim.gif", "loss.png")
 WHITE = (1.0, 1.0, 1.0)
+INIT_NAMES = {"arap": "ARAP init", "poisson": "Poisson init"}  # Table 1's FirstStage variants, as labels
 
 
 def atomic_write_json(path: Path, data) -> None:
@@ -61,6 +66,46 @@ def remove_previous_outputs(out: Path, keep_state: bool) -> None:
         if frames.is_dir():
             for f in frames.glob("*.png"):
                 f.unlink()
+
+
+def picture_look(mesh: Mesh, look: str, dim: str) -> str:
+    """Look of the pictures (summary.png, optim.gif) of ``mesh`` seen with the ``dim`` rig ('2d'/'3d').
+
+    'shaded' for a 3D view of a mesh with neither texture nor vertex colours, which the unlit look
+    shows as one flat colour inside its outline; otherwise ``look``, the look the prior sees.
+    """
+    if dim == "3d" and not mesh.has_texture and mesh.colors is None:
+        return "shaded"
+    return look
+
+
+def picture_renderer(mesh: Mesh, dim: str, resolution: int, look: str = "unlit", spp: int = 4,
+                     variant: str = "llvm_ad_rgb"):
+    """The :class:`~apap_mi.render.Renderer` of the pictures: the ``dim`` rig in :func:`picture_look`'s look.
+
+    At least 4 samples per pixel, 16 when shaded: the key light is sampled, and fewer samples leave
+    the pictures grainy.
+    """
+    from apap_mi.render import Renderer
+
+    look = picture_look(mesh, look, dim)
+    return Renderer(mesh, views=dim, resolution=resolution, spp=max(spp, 16 if look == "shaded" else 4), look=look,
+                    variant=variant)
+
+
+def method_name(config: "DeformConfig") -> str:
+    """Name of the method a resolved config runs, as summary.png and report.json label its result.
+
+    'APAP' is Alg. 1 (FirstStage by L_h, then the SecondStage); 'L_h only' is the FirstStage alone
+    (``stages='first'`` or prior 'none'). A Table 1 FirstStage variant is named in brackets, or
+    alone without the SecondStage; ``stages='second'`` starts from J_0 whatever ``init`` says.
+    """
+    init = "lh" if config.stages == "second" else config.init  # as deform() chooses J's start
+    if not config.runs_second_stage:
+        return "L_h only" if init == "lh" else INIT_NAMES[init]
+    if config.stages == "second":
+        return "APAP (SecondStage only)"
+    return "APAP" if init == "lh" else f"APAP ({INIT_NAMES[init]})"
 
 
 def render_view(renderer, V: np.ndarray | torch.Tensor, view: int, seed: int = 0) -> np.ndarray:
@@ -166,6 +211,7 @@ def report_dict(source: Mesh, edit, result, prior_name: str, lora_info, sds: dic
     last = {k: (h[k][-1] if h[k] else None) for k in ("L_h", "L_sds")}
     return {
         "status": "complete",
+        "method": method_name(result.config),
         "mesh": {"name": source.name, "object_name": result.config.object_name, "vertices": len(source.V),
                  "faces": len(source.F), "planar": source.is_planar, "repairs": source.log},
         "prior": prior_name,
@@ -189,7 +235,7 @@ def write_all(out: Path, source: Mesh, edit, result, renderer, frames: FrameReco
     """Write every output file of a run; ``report.json`` last. ``sds``: the prior's SDS settings, when used."""
     save_obj(result.mesh, out / "deformed.obj")
     if renderer is not None:
-        results = [("APAP", result.mesh.V)] + list(extra_results or [])
+        results = [(method_name(result.config), result.mesh.V)] + list(extra_results or [])
         atomic_write_bytes(out / "summary.png", png_bytes(summary_image(renderer, source, results, edit)))
         if frames is not None:
             write_gif(frames.frames(), out / "optim.gif")

@@ -44,3 +44,22 @@ def test_deform_exits_without_leaked_native_objects(tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     assert (tmp_path / "run" / "report.json").is_file()
     assert "leaked" not in run.stderr, run.stderr[-3000:]
+
+
+def test_deform_piped_to_a_file_writes_a_few_progress_lines(tmp_path):
+    """With stderr not a terminal each stage's bar is a few whole lines, not one redraw per iteration."""
+    from apap_mi.commands.demo import sample_dir
+    from apap_mi.progress import LOG_UPDATES
+
+    sample = sample_dir()
+    log = tmp_path / "log.txt"
+    args = [sys.executable, "-m", "apap_mi.cli", "deform", str(sample / "mesh.obj"), "--edit", str(sample / "edit.json"),
+            "--out", str(tmp_path / "run"), "--stages", "first", "--iters-first", "200", "--frame-every", "0"]
+    with open(log, "w") as f:
+        run = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, text=True)
+    text = log.read_text()
+    assert run.returncode == 0, text[-3000:]
+    bars = [line for line in text.splitlines() if line.startswith("stage 1:")]
+    assert "\r" not in text
+    assert 2 <= len(bars) <= LOG_UPDATES + 3, text  # first, LOG_UPDATES updates, the closing line
+    assert bars[-1].split("|")[0].strip().endswith("100%")

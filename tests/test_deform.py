@@ -171,7 +171,7 @@ def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch, tmp_path):
     deform(m, e, dataclasses.replace(cfg, sds_t_max=None), prior=prior, progress=False)
     assert np.array(seen[40:])[:, 0].max() > 0.25 * T[0]  # the prior's own range reaches higher
     for bad in (0.0, 1.5):
-        with pytest.raises(ValueError, match="sds_t_max must lie in"):
+        with pytest.raises(ValueError, match="sds-t-max must lie in"):
             dataclasses.replace(cfg, sds_t_max=bad).resolved(m, e)
 
 
@@ -211,11 +211,12 @@ def test_missing_weights_no_anchor_nan_target(inputs):
 
     with pytest.raises(ModelNotFoundError, match="--model"):
         cli(["deform", str(d / "mesh.obj"), "--edit", str(d / "edit.json"), "--prior", "sd", "--model", str(d / "nowhere"),
-             "--out", str(out)])
+             "--out", str(out), "--debug"])  # --debug: the error itself, not its one-line print
     assert not (out / "report.json").exists()
     (d / "noanchor.json").write_text(json.dumps({"handles": [{"position": [0, 0, 0], "target": [0, 1, 0]}], "anchors": []}))
     with pytest.raises(EditError, match="no anchors"):
-        cli(["deform", str(d / "mesh.obj"), "--edit", str(d / "noanchor.json"), "--prior", "none", "--out", str(out)])
+        cli(["deform", str(d / "mesh.obj"), "--edit", str(d / "noanchor.json"), "--prior", "none", "--out", str(out),
+             "--debug"])
     with pytest.raises(EditError, match="not finite"):
         deform(m, Edit(e.handle_ids, [[0.0, np.nan, 0.0]], e.anchor_ids, e.anchor_targets), DeformConfig(prior="none"))
     assert not (out / "report.json").exists()
@@ -304,5 +305,4 @@ def test_cli_resume_from_folder_alone(inputs, monkeypatch):
     assert cli(["deform", "--resume", str(out)]) == 0
     r = json.loads((out / "report.json").read_text())
     assert r["iterations"]["first"] == 12
-    with pytest.raises(SystemExit, match="MESH and --out"):
-        cli(["deform", "--edit", str(d / "edit.json")])
+    assert cli(["deform", "--edit", str(d / "edit.json")]) == 2  # "give MESH and --out DIR", one line

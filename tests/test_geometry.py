@@ -131,3 +131,28 @@ def test_scipy_fallback_agrees():
     b = PoissonSystem(m.V, m.F, [0], backend="scipy")
     J = a.J0 * 1.1
     assert torch.allclose(a.solve(J), b.solve(J), atol=1e-10)
+
+
+@pytest.mark.parametrize("release", [True, False], ids=["released", "negative-control"])
+def test_script_exits_without_leak_reports(tmp_path, release):
+    """A script whose globals keep an autograd graph of a solve (and so the native factor) exits quietly.
+
+    Negative control: without the exit hook that frees the factors, nanobind reports the leak."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "script.py"
+    script.write_text(
+        "import atexit, torch\n"
+        "from apap_mi.geometry import PoissonSystem\n"
+        "from apap_mi.geometry import poisson\n"
+        f"if not {release}:\n    atexit.unregister(poisson._release_native_factors)\n"
+        "V0 = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]\n"
+        "s = PoissonSystem(torch.tensor(V0, dtype=torch.float64).numpy(), [[0, 1, 2], [0, 2, 3]], [0, 1])\n"
+        "J = s.J0.clone().requires_grad_(True)\n"
+        "V = s.solve(J)\n"
+        "assert poisson._CholespyFactor._live, 'the test needs the cholespy factor'\n"
+    )
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert ("nanobind: leaked" in run.stderr) is not release, run.stderr

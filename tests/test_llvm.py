@@ -41,9 +41,17 @@ def test_ignores_old_versions_only(tmp_path):
 
 def test_user_setting_wins(tmp_path):
     _touch(tmp_path, "libLLVM.so.19.1")
-    env = {ENV_VAR: "/opt/my/libLLVM.so"}
-    assert configure_libllvm(env, dirs=[str(tmp_path)], platform="linux") == "/opt/my/libLLVM.so"
-    assert env[ENV_VAR] == "/opt/my/libLLVM.so"
+    mine = str(tmp_path / "libLLVM-mine.so")
+    open(mine, "w").close()
+    env = {ENV_VAR: mine}
+    assert configure_libllvm(env, dirs=[str(tmp_path)], platform="linux") == mine
+    assert env[ENV_VAR] == mine
+
+
+def test_user_setting_that_is_no_file_is_an_error(tmp_path):
+    _touch(tmp_path, "libLLVM.so.19.1")
+    with pytest.raises(LLVMNotFoundError, match="is not a file"):
+        configure_libllvm({ENV_VAR: str(tmp_path / "missing.so")}, dirs=[str(tmp_path)], platform="linux")
 
 
 def test_sets_environment(tmp_path):

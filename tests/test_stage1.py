@@ -43,9 +43,10 @@ def test_handle_loss_definition():
 
 
 def test_arap_meets_constraints():
-    for m, h, a in ((sphere_mesh(2), 3, 40), (grid_mesh(8), 80, 0)):
+    # 3D needs three anchors not on one line (two points leave a free rotation); 2D needs two points
+    for m, h, a in ((sphere_mesh(2), 3, [40, 41, 60]), (grid_mesh(8), 80, [0])):
         d = [0.0, 0.2, 0.0]
-        e = _edit(m, h, a, d)
+        e = Edit([h], m.V[[h]] + d, a, m.V[a], region_radius=0.0)
         out = arap(m, e)
         np.testing.assert_allclose(out.V[h], m.V[h] + d, atol=1e-9)
         np.testing.assert_allclose(out.V[a], m.V[a], atol=1e-9)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from apap_mi.errors import UserError
+
 
 def add_mesh_and_edit(p: argparse.ArgumentParser, optional: bool = False) -> None:
     """MESH, the edit and --out; with ``optional`` they may be left out (e.g. for --resume)."""
@@ -23,9 +25,10 @@ def load_inputs(args: argparse.Namespace):
     from apap_mi.geometry import load_mesh
 
     if args.edit is None and (args.handles is None or args.anchors is None):
-        raise SystemExit("error: give --edit EDIT.json, or both --handles H.txt and --anchors A.txt")
+        raise UserError("give --edit EDIT.json, or both --handles H.txt and --anchors A.txt")
     if args.edit is not None and (args.handles is not None or args.anchors is not None):
-        raise SystemExit("error: give either --edit or --handles/--anchors, not both")
+        raise UserError("give either --edit or --handles/--anchors, not both")
+    check_out_folder(args.out)
     mesh = load_mesh(args.mesh, object_name=args.object_name)
     for line in mesh.log:
         print(f"[apap-mi] {args.mesh.name}: {line}")
@@ -37,8 +40,14 @@ def load_inputs(args: argparse.Namespace):
     return mesh, edit
 
 
+def check_out_folder(out: Path) -> None:
+    """``--out`` must be a folder or a path that does not exist yet."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; give the name of a folder (it is created)")
+
+
 def _check_not_inside_inputs(out: Path, inputs) -> None:
     out = out.resolve()
     for path in inputs:
         if path is not None and path.resolve() == out:
-            raise SystemExit(f"error: --out {out} is an input file")
+            raise UserError(f"--out {out} is an input file")

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from apap_mi.commands._common import add_mesh_and_edit, load_inputs
+from apap_mi.errors import UserError
 
 
 def add_parser(sub) -> None:
@@ -53,7 +54,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-    from apap_mi.deform import DeformConfig
+    from apap_mi.config import DeformConfig
 
     names = {f.name for f in dataclasses.fields(DeformConfig)}
     given = {k: v for k, v in vars(args).items() if k in names and v is not None}
@@ -78,9 +79,15 @@ def _remember_command(args: argparse.Namespace) -> None:
 
 def _restore_command(args: argparse.Namespace) -> argparse.Namespace:
     path = args.resume / COMMAND_FILE
+    if not args.resume.is_dir():
+        raise UserError(f"--resume {args.resume}: no such folder; give the --out folder of an interrupted run")
     if not path.is_file():
-        raise SystemExit(f"error: --resume {args.resume}: {path} not found (was the run started with `apap-mi deform`?)")
-    saved = json.loads(path.read_text())
+        raise UserError(f"--resume {args.resume} is not a run folder: {path} not found "
+                        "(--resume continues a run that `apap-mi deform --out DIR` started)")
+    try:
+        saved = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise UserError(f"--resume {args.resume}: {path} is damaged ({exc}); start the run again without --resume")
     for k, v in saved.items():
         if k in _INPUT_KEYS and v is not None:
             v = Path(v) if k != "object_name" else v
@@ -89,16 +96,24 @@ def _restore_command(args: argparse.Namespace) -> argparse.Namespace:
     return args
 
 
-def run(args: argparse.Namespace) -> int:
-    from apap_mi.deform import deform
+def _remove_if_empty(folder: Path) -> None:
+    try:
+        folder.rmdir()
+    except OSError:
+        pass  # it holds something (e.g. a LoRA cache): keep it
 
+
+def run(args: argparse.Namespace) -> int:
     resume = args.resume is not None
     if resume:
         args = _restore_command(args)
     elif args.mesh is None or args.out is None:
-        raise SystemExit("error: give MESH and --out DIR (or --resume DIR to continue a run)")
+        raise UserError("give MESH and --out DIR (or --resume DIR to continue a run)")
+    config = config_from_args(args).validate()  # bad flag values fail before any file is read
     mesh, edit = load_inputs(args)
-    config = config_from_args(args)
+    from apap_mi.deform import deform  # torch: only once the inputs are known to be good
+
+    new_folder = not args.out.exists()
     args.out.mkdir(parents=True, exist_ok=True)
     if not resume:
         _remember_command(args)
@@ -107,6 +122,11 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print(f"\n[apap-mi] interrupted; continue with: apap-mi deform --resume {args.out}")
         return 130
+    except UserError:
+        if new_folder and not resume:  # leave no half-made run folder behind
+            (args.out / COMMAND_FILE).unlink(missing_ok=True)
+            _remove_if_empty(args.out)
+        raise
     print(
         f"[apap-mi] handle error {result.handle_error_before:.4f} -> {result.handle_error_after:.4f} "
         f"(normalised units); wrote {args.out}/deformed.obj, report.json, summary.png"

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from apap_mi.errors import UserError
+
 
 def add_parser(subparsers) -> None:
     from apap_mi.mesh2d import EditSuggestionConfig, Mesh2DConfig
@@ -52,10 +54,10 @@ def run(args: argparse.Namespace) -> int:
     from apap_mi.mesh2d import EditSuggestionConfig, Mesh2DConfig, image_to_mesh, suggest_edits
 
     if args.suggest_edits < 0:
-        raise SystemExit("--suggest-edits must be 0 or more")
+        raise UserError("--suggest-edits must be 0 or more")
     lo, hi = args.magnitude
     if not 0 < lo <= hi:
-        raise SystemExit(f"--magnitude needs 0 < MIN <= MAX, got {lo:g} {hi:g}")
+        raise UserError(f"--magnitude needs 0 < MIN <= MAX, got {lo:g} {hi:g}")
     config = Mesh2DConfig(n_vertices=args.vertices, min_angle=args.min_angle, white_threshold=args.white_threshold,
                           keep_holes=args.keep_holes)
     mesh, mask = image_to_mesh(args.image, args.mask, config, object_name=args.object_name)

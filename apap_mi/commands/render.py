@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from apap_mi.errors import UserError
+
 OUTPUT_FORMATS = (".png", ".exr")
 
 
@@ -67,9 +69,9 @@ def run(args: argparse.Namespace) -> int:
 
     for out in args.out:
         if out.suffix.lower() not in OUTPUT_FORMATS:
-            raise SystemExit(f"--out {out}: use a .png or .exr file name")
+            raise UserError(f"--out {out}: use a .png or .exr file name")
     if args.views is not None and args.views < 1:
-        raise SystemExit("--views must be at least 1")
+        raise UserError("--views must be at least 1")
     mesh = load_mesh(args.mesh)
     template = template_path(args.scene or ("2d" if mesh.is_planar else "3d_four_view"))
     params = {}

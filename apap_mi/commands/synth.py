@@ -21,6 +21,8 @@ import json
 import time
 from pathlib import Path
 
+from apap_mi.errors import UserError
+
 
 def add_parser(subparsers) -> None:
     from apap_mi.synth import CATEGORIES
@@ -72,19 +74,21 @@ def _write_object(edits, folder: Path) -> dict:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from apap_mi.progress import progress_bar
+
     from apap_mi.synth import CATEGORIES, make_edits
 
     unknown = [c for c in args.categories if c not in CATEGORIES]
     if unknown:
-        raise SystemExit(f"error: unknown categories {unknown}; choose from {' '.join(CATEGORIES)}")
+        raise UserError(f"unknown categories {unknown}; choose from {' '.join(CATEGORIES)}")
     if args.per_category < 1:
-        raise SystemExit("error: --per-category must be at least 1")
+        raise UserError("--per-category must be at least 1")
     dims = ("3d", "2d") if args.dim == "both" else (args.dim,)
     jobs = [(c, args.seed + k, d) for c in args.categories for k in range(args.per_category) for d in dims]
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     n_objects = n_edits = 0
-    for category, seed, dim in tqdm(jobs, desc="apap-mi synth", unit="object"):
+    for category, seed, dim in progress_bar(jobs, desc="apap-mi synth", unit="object"):
         edits = make_edits(category, seed, dim=dim)
         if not edits:
             tqdm.write(f"[apap-mi] {category} seed {seed}: no edit shows in {dim}; skipped")

@@ -13,6 +13,8 @@ import argparse
 import json
 from pathlib import Path
 
+from apap_mi.errors import UserError
+
 
 def _ints(text: str) -> tuple[int, ...]:
     try:
@@ -79,18 +81,18 @@ def _load_or_render(args, image_size: int):
         train = RenderSet.load(args.data)
         heldout = RenderSet.load(args.heldout_data) if args.heldout_data is not None else None
         if args.categories is not None and tuple(args.categories) != train.categories:
-            raise SystemExit(f"error: --categories {args.categories} differ from {args.data}'s {train.categories}")
+            raise UserError(f"--categories {args.categories} differ from {args.data}'s {train.categories}")
         return train, heldout, {"train_file": str(args.data), "heldout_file": str(args.heldout_data)}
     if args.heldout_data is not None:
-        raise SystemExit("error: --heldout-data needs --data")
+        raise UserError("--heldout-data needs --data")
     from apap_mi import synth
 
     categories = tuple(args.categories) if args.categories else tuple(synth.CATEGORIES)
     unknown = [c for c in categories if c not in synth.CATEGORIES]
     if unknown:
-        raise SystemExit(f"error: unknown categories {unknown}; known: {list(synth.CATEGORIES)}")
+        raise UserError(f"unknown categories {unknown}; known: {list(synth.CATEGORIES)}")
     if args.train_per_category > len(TRAIN_SEEDS) or args.heldout_per_category > len(REFERENCE_SEEDS):
-        raise SystemExit(f"error: at most {len(TRAIN_SEEDS)} training and {len(REFERENCE_SEEDS)} held-out samples per family")
+        raise UserError(f"at most {len(TRAIN_SEEDS)} training and {len(REFERENCE_SEEDS)} held-out samples per family")
     resolution = args.render_resolution or 2 * image_size
     settings = {"categories": list(categories), "kinds": list(args.kinds), "image_size": image_size,
                 "render_resolution": resolution, "spp": args.spp, "train_meshes": "parts_mesh", "heldout_meshes": "build",
@@ -98,7 +100,7 @@ def _load_or_render(args, image_size: int):
                 "heldout_seeds": [REFERENCE_SEEDS.start, REFERENCE_SEEDS.start + args.heldout_per_category]}
     meta = args.out / "data.json"
     if meta.is_file() and json.loads(meta.read_text()) != settings:
-        raise SystemExit(f"error: {args.out} holds renders made with other data settings ({meta}); use a new --out")
+        raise UserError(f"{args.out} holds renders made with other data settings ({meta}); use a new --out")
     sets = []
     # Training renders use the parts meshes (fast, same solid); held-out renders the exact builds the
     # optimiser deforms, so the held-out loss also measures that small tessellation gap.
@@ -125,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     from apap_mi.prior.train_tiny import TrainConfig, image_grid, train
 
     if args.threads < 1:
-        raise SystemExit("error: --threads must be >= 1")
+        raise UserError("--threads must be >= 1")
     torch.set_num_threads(args.threads)
     train_set, heldout, data_info = _load_or_render(args, args.image_size)
     model_cfg = TinyPriorConfig(

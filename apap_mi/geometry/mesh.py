@@ -16,13 +16,14 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from apap_mi.errors import UserError, readable_file
 from apap_mi.fileio import atomic_write_bytes
 
 DEFAULT_COLOR = (0.72, 0.72, 0.75)
 """Plain colour given to meshes that have neither a texture nor vertex colours."""
 
 
-class MeshError(ValueError):
+class MeshError(UserError, ValueError):
     """A mesh that cannot be used as given; the message says why and what to do."""
 
 
@@ -382,13 +383,17 @@ def load_mesh(path: str | os.PathLike, normalise: bool = True, object_name: str 
     UVs with their texture image, or vertex colours, are kept when present; a mesh with neither gets a
     plain colour. ``object_name`` defaults to ``metadata.json``'s ``object_name`` beside the file.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"mesh file not found: {path}")
+    path = readable_file(path, "mesh file")
     ext = path.suffix.lower()
     if ext not in SUPPORTED_FORMATS:
         raise MeshError(f"{path}: unsupported format '{ext}'; use one of {', '.join(SUPPORTED_FORMATS)}")
-    data = _read_obj(path) if ext == ".obj" else _read_trimesh(path)
+    try:
+        data = _read_obj(path) if ext == ".obj" else _read_trimesh(path)
+    except MeshError:
+        raise
+    except Exception as exc:  # a reader's own error on a damaged file: say which file, not where it broke
+        raise MeshError(f"{path}: cannot read it as a {ext[1:].upper()} mesh ({type(exc).__name__}: {exc}); "
+                        "is the file complete? re-export it from your modelling tool") from exc
     if len(data["F"]) == 0:
         raise MeshError(f"{path}: no faces found")
     if object_name is None:

@@ -8,7 +8,9 @@ backward pass is one triangular solve pair with that factor.
 
 from __future__ import annotations
 
+import atexit
 import warnings
+import weakref
 
 import numpy as np
 import scipy.sparse as sp
@@ -31,6 +33,15 @@ class _ScipyFactor:
 
 
 class _CholespyFactor:
+    """CHOLMOD's factor through cholespy (a native object).
+
+    Autograd graphs keep the system, and so this factor, alive through their saved context; a graph
+    still referenced by a script's globals at exit outlives the nanobind module, which then reports the
+    factor as leaked. :func:`_release_native_factors` frees every live factor first, at exit.
+    """
+
+    _live: "weakref.WeakSet[_CholespyFactor]" = weakref.WeakSet()
+
     def __init__(self, A: sp.spmatrix):
         from cholespy import CholeskySolverD, MatrixType
 
@@ -43,12 +54,19 @@ class _CholespyFactor:
             np.ascontiguousarray(A.data, dtype=np.float64),
             MatrixType.COO,
         )
+        _CholespyFactor._live.add(self)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         b = np.ascontiguousarray(b, dtype=np.float64)
         x = np.empty_like(b)
         self._solver.solve(b, x)
         return x
+
+
+@atexit.register
+def _release_native_factors() -> None:
+    for factor in list(_CholespyFactor._live):
+        factor._solver = None
 
 
 def _factorize(A: sp.spmatrix, backend: str):

@@ -247,9 +247,9 @@ def finetune_lora(
     losses = []
     iterator = batch_schedule(images.shape[0], cfg.batch_size, steps, generator)
     if progress:
-        from tqdm.auto import tqdm
+        from apap_mi.progress import progress_bar
 
-        iterator = tqdm(iterator, desc="LoRA", unit="step")
+        iterator = progress_bar(iterator, total=steps, desc="LoRA", unit="step")
     for idx in iterator:
         idx = idx.to(images.device)
         background = torch.rand(len(idx), 3, generator=generator, device=gen_device).to(images.device)
@@ -257,7 +257,7 @@ def finetune_lora(
             z0 = encode(composite(images[idx], masks[idx], background))
         losses.append(lora_step(predict_noise, z0, alphas_cumprod, optimizer, cfg.max_grad_norm, generator))
         if progress:
-            iterator.set_postfix(loss=f"{losses[-1]:.4f}")
+            iterator.set_postfix(loss=f"{losses[-1]:.4f}", refresh=False)
     return losses
 
 

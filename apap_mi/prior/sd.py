@@ -23,12 +23,14 @@ renders of the source over random background colours, prompt "a photo of sks {ob
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
+from apap_mi.errors import UserError
 from apap_mi.prior.base import Prior, SDSConfig, guided_noise, sample_timestep, sds_gradient, sds_surrogate
 from apap_mi.prior.lora import (
     LoRAMetadata,
@@ -46,7 +48,7 @@ SPECIAL_TOKEN = "sks"
 """The DreamBooth identifier of the instance in the LoRA prompt (official APAP default)."""
 
 
-class ModelNotFoundError(FileNotFoundError):
+class ModelNotFoundError(UserError, FileNotFoundError):
     """The Stable Diffusion weights are not on this machine; the message says where we looked and what to do."""
 
 
@@ -86,6 +88,27 @@ def _looks_like_path(model: str) -> bool:
         or "\\" in model
         or model.count("/") != 1
     )
+
+
+class _NoTorchvisionFallbackNotice(logging.Filter):
+    """Drops transformers' notice that an image processor falls back to PIL without torchvision.
+
+    SD 2.1's feature extractor is only loaded, never used by the SDS loss, so the notice (printed twice
+    on every run) gives the user nothing to act on. Every other transformers message passes.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "requires torchvision (not installed); falling back to" not in record.getMessage()
+
+
+def _quiet_transformers() -> None:
+    """Attach :class:`_NoTorchvisionFallbackNotice` to the logger that prints it (once per process)."""
+    logger = logging.getLogger("transformers.utils.import_utils")
+    if not any(isinstance(f, _NoTorchvisionFallbackNotice) for f in logger.filters):
+        logger.addFilter(_NoTorchvisionFallbackNotice())
+
+
+_quiet_transformers()  # before anything here imports diffusers' pipelines
 
 
 def resolve_model(model: str | os.PathLike, cache_dir: str | os.PathLike | None = None, offline: bool | None = None) -> Path:

@@ -193,7 +193,7 @@ def generate_renders(
     """
     import sys
 
-    from tqdm import tqdm
+    from apap_mi.progress import progress_bar
 
     from apap_mi.synth import BuildError
 
@@ -201,7 +201,7 @@ def generate_renders(
     seeds = list(seeds)
     images, masks, labels, seed_col, views, kinds = [], [], [], [], [], []
     jobs = [(c, s) for c in range(len(categories)) for s in seeds]
-    for c, s in tqdm(jobs, desc="rendering", disable=not progress, dynamic_ncols=True):
+    for c, s in progress_bar(jobs, desc="rendering", disable=not progress):
         try:
             views_of_sample = render(categories[c], s)
         except (BuildError, ValueError) as exc:
@@ -319,7 +319,7 @@ def train(
     ``on_checkpoint(step, ema_unet)`` runs after each checkpoint (e.g. to draw a sample grid).
     ``data_info`` (how the data was made) is recorded in ``final/config.json``.
     """
-    from tqdm import tqdm
+    from apap_mi.progress import progress_bar
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -367,7 +367,7 @@ def train(
     labels = torch.from_numpy(data.labels)
     T = model_cfg.num_train_timesteps
     end = cfg.steps if stop_after is None else min(cfg.steps, state.step + stop_after)
-    bar = tqdm(total=cfg.steps, initial=state.step, desc="train-prior", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(total=cfg.steps, initial=state.step, desc="train-prior", disable=not progress)
     t_start = time.perf_counter() - state.seconds
     while state.step < end:
         idx = torch.randint(0, len(data), (cfg.batch_size,), generator=gen)
@@ -391,7 +391,7 @@ def train(
         state.train_loss.append(float(loss.item()))
         state.seconds = time.perf_counter() - t_start
         bar.update(1)
-        bar.set_postfix(loss=f"{np.mean(state.train_loss[-50:]):.4f}", lr=f"{sched.get_last_lr()[0]:.1e}")
+        bar.set_postfix(loss=f"{np.mean(state.train_loss[-50:]):.4f}", lr=f"{sched.get_last_lr()[0]:.1e}", refresh=False)
         if state.step % cfg.checkpoint_every == 0 or state.step == cfg.steps:
             _checkpoint(out, unet, ema, opt, sched, gen, state, model_cfg, cfg, data, heldout, alphas_cumprod)
             if on_checkpoint is not None:

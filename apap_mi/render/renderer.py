@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 import apap_mi  # noqa: F401  (selects libLLVM before drjit is imported)
+from apap_mi._llvm import require_libllvm
 from apap_mi.geometry.mesh import Mesh
 from apap_mi.options import LOOKS
 from apap_mi.render.cameras import FOV_X_DEG, Views, project, rig_views
@@ -212,6 +213,8 @@ class Renderer:
             raise ValueError(f"resolution and spp must be positive, got {resolution} and {spp}")
         if not variant.endswith("_ad_rgb"):
             raise ValueError(f"variant must be an AD RGB variant ('llvm_ad_rgb' or 'cuda_ad_rgb'), got '{variant}'")
+        if variant.startswith("llvm"):
+            require_libllvm()
         import drjit as dr
         import mitsuba as mi
 

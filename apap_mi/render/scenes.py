@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 import apap_mi  # noqa: F401  (selects libLLVM before drjit is imported)
+from apap_mi._llvm import require_libllvm
 from apap_mi.geometry.mesh import Mesh, load_mesh, save_obj
 from apap_mi.render.cameras import camera_frame, turntable_views
 from apap_mi.render.renderer import orient_faces
@@ -116,6 +117,8 @@ def load_scene(template: str | Path, mesh: Mesh | str | Path | None = None, vari
         params: further template parameters, e.g. ``spp=16, width=64, height=64``; tuples become
             comma-separated lists (``background=(1, 1, 1)``).
     """
+    if variant.startswith("llvm"):
+        require_libllvm()
     import mitsuba as mi
 
     path = template_path(template)
