@@ -112,7 +112,7 @@ def run_arap_to_folder(mesh: Mesh, edit: Edit, out, resolution: int = 256, max_i
     from pathlib import Path
 
     from apap_mi import outputs
-    from apap_mi.deform import handle_error
+    from apap_mi.metrics import handle_error
     from apap_mi.geometry.mesh import save_obj
 
     out = Path(out)

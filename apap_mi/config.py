@@ -11,6 +11,8 @@ from apap_mi.edit import Edit
 from apap_mi.errors import ConfigError
 from apap_mi.geometry.mesh import Mesh
 from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
+from apap_mi.presets import FIELDS as PRESET_FIELDS
+from apap_mi.presets import preset
 
 
 def _flag(name: str) -> str:
@@ -20,21 +22,22 @@ def _flag(name: str) -> str:
 
 @dataclass
 class DeformConfig:
-    """Settings of Alg. 1. Defaults are the paper's (supplementary Sec. B) unless stated."""
+    """Settings of Alg. 1. Defaults are the paper's (supplementary Sec. B) unless stated; a field that is
+    None by default and "from the preset" is filled by :meth:`resolved` from :mod:`apap_mi.presets`."""
 
     prior: str = "tiny"
     """Image prior for L_SDS: 'tiny' (embedded DDPM shipped with the package), 'sd' (Stable Diffusion
     2.1-base + LoRA, the paper's) or 'none' (L_h only: the SecondStage is skipped)."""
     dim: str = "auto"
     """'2d' (one front view), '3d' (four canonical views) or 'auto' (planar mesh -> 2d)."""
-    iters_first: int = 300
-    """M: FirstStage iterations of L_h."""
+    iters_first: int | None = None
+    """M: FirstStage iterations of L_h; None -> from the preset."""
     iters_second: int | None = None
-    """N: SecondStage iterations of L_h + L_SDS; None -> 700 for 2D, 1000 for 3D."""
+    """N: SecondStage iterations of L_h + L_SDS; None -> from the preset."""
     lr: float = 1e-3
     """Adam learning rate on J in both stages (the paper's), unless ``lr_second`` is set."""
     lr_second: float | None = None
-    """Adam learning rate of the SecondStage; None -> ``lr``. Adam normalises each entry's step (at
+    """Adam learning rate of the SecondStage; None -> from the preset (None there: ``lr``). Adam normalises each entry's step (at
     most about lr per iteration), so where L_h is flat the SDS gradient moves J by up to this much
     per iteration whatever w_sds is; w_sds only reweighs L_SDS where L_h also pulls. This, more
     than w_sds, bounds how far a noisy prior can push the shape (experiments/results/sds_strength.md)."""
@@ -46,7 +49,7 @@ class DeformConfig:
     except for such plain 3D meshes, which they always show shaded (``outputs.picture_look``)."""
     sds_t_max: float | None = None
     """Upper end of the SDS timestep range t ~ U[t_min, t_max] (fractions of the training steps);
-    None -> the prior's own (0.98, the paper's, for both shipped priors). Lower values keep the
+    None -> from the preset (None there: the prior's own, 0.98, the paper's, for both shipped priors). Lower values keep the
     prior on fine detail: at high t it only sees a blurred silhouette of the render."""
     w_h: float = 1.0
     """Weight of the handle loss L_h."""
@@ -57,7 +60,7 @@ class DeformConfig:
     region_radius: float | None = None
     """r of region handles/anchors in normalised units; None -> the edit's (0.01 by default)."""
     region_handles: bool | None = None
-    """Grow handles into regions of radius r; None -> True for 2D, False for 3D (as the paper)."""
+    """Grow handles into regions of radius r; None -> from the preset (the paper: in 2D, not in 3D)."""
     region_anchors: bool = True
     """Grow anchors into regions of radius r (the paper does, in 2D and 3D)."""
     init: str = "lh"
@@ -68,11 +71,11 @@ class DeformConfig:
     lora: bool = True
     """Instance adaptation of the prior with LoRA on renders of the source (Sec. 3.2)."""
     lora_steps: int | None = None
-    """LoRA steps; None -> 60 for 2D, 200 for 3D (the paper's)."""
+    """LoRA steps of the instance adaptation; None -> from the preset."""
     resolution: int | None = None
-    """Render resolution; None -> the prior's preset: 512 for 'sd' (the paper's), twice the embedded
-    prior's working size for 'tiny' (a 48 px model gets 96 px renders, resized down with
-    antialiasing: a CPU preset, as the model works at low resolution), 256 for 'none' (pictures only)."""
+    """Render resolution of what the prior sees; None -> from the preset (the paper's 512 with 'sd',
+    twice the embedded prior's working size with 'tiny': a 48 px model gets 96 px renders, resized
+    down with antialiasing)."""
     spp: int = 4
     """Samples per pixel of the differentiable renders (anti-aliasing)."""
     seed: int = 0
@@ -130,27 +133,25 @@ class DeformConfig:
                               f"got {self.sds_t_max}")
         return self
 
-    def resolved(self, mesh: Mesh, edit: Edit) -> "DeformConfig":
-        """A copy with every None replaced by its documented default for this mesh and edit."""
+    def resolved(self, mesh: Mesh, edit: Edit, prior=None) -> "DeformConfig":
+        """A copy with every None replaced by its default for this mesh and edit.
+
+        The fields of :data:`apap_mi.presets.FIELDS` come from the (prior, dim) preset. A preset
+        resolution of None means twice the loaded ``prior``'s working size (``prior.image_size``): it
+        stays None until that prior is given.
+        """
         self.validate()
         dim = ("2d" if mesh.is_planar else "3d") if self.dim == "auto" else self.dim
-        two_d = dim == "2d"
-        if self.resolution is not None:
-            resolution = self.resolution
-        elif self.prior == "sd":
-            resolution = 512
-        elif self.prior == "tiny":
-            resolution = None  # twice the loaded model's image_size, set once the prior is loaded
-        else:
-            resolution = 256
+        p = preset(self.prior, dim)
+        filled = {name: getattr(self, name) if getattr(self, name) is not None else getattr(p, name) for name in PRESET_FIELDS}
+        size = getattr(prior, "image_size", None) if prior is not None else None
+        if filled["resolution"] is None and size:
+            filled["resolution"] = 2 * size
         return dataclasses.replace(
             self,
             dim=dim,
-            iters_second=self.iters_second if self.iters_second is not None else (700 if two_d else 1000),
+            **filled,
             region_radius=self.region_radius if self.region_radius is not None else edit.region_radius,
-            region_handles=self.region_handles if self.region_handles is not None else two_d,
-            lora_steps=self.lora_steps if self.lora_steps is not None else (60 if two_d else 200),
-            resolution=resolution,
             variant=self.variant or ("cuda_ad_rgb" if str(self.device).startswith("cuda") else "llvm_ad_rgb"),
             object_name=self.object_name or mesh.object_name or mesh.name,
         )
@@ -162,3 +163,23 @@ class DeformConfig:
     @property
     def runs_first_stage(self) -> bool:
         return self.stages in ("both", "first") or self.prior == "none"
+
+
+def field_docs(cls) -> dict[str, str]:
+    """{field name: its docstring} of a dataclass whose fields are documented by a string below them.
+
+    Read from the class's source with :mod:`ast` (no import of anything the class does not import), so
+    the command line and the editor show the same words as the code.
+    """
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for node, after in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs

@@ -30,6 +30,7 @@ from apap_mi.errors import UserError
 from apap_mi.geometry.mesh import Mesh, drop_small_components
 from apap_mi.geometry.operators import jacobians
 from apap_mi.geometry.poisson import PoissonSystem
+from apap_mi.metrics import handle_error
 
 
 
@@ -64,11 +65,6 @@ class Result:
 def handle_loss(V: torch.Tensor, handle_ids: torch.Tensor, T_h: torch.Tensor) -> torch.Tensor:
     """L_h = mean over handle vertices of ||K_h V - T_h||^2 (Eqn. 5, official normalisation)."""
     return ((V[handle_ids] - T_h) ** 2).sum(dim=-1).mean()
-
-
-def handle_error(V: np.ndarray, handle_ids: np.ndarray, T_h: np.ndarray) -> float:
-    """Mean Euclidean distance of the handles to their targets (normalised units)."""
-    return float(np.linalg.norm(np.asarray(V)[handle_ids] - T_h, axis=1).mean())
 
 
 def poisson_init(mesh: Mesh, edit: Edit, G=None, M=None) -> np.ndarray:
@@ -195,81 +191,120 @@ def _check_finite(it: int, stage: int, values: dict[str, torch.Tensor], J: torch
         )
 
 
-def _run_stage(
-    stage: int,
-    iterations: int,
-    state: _State,
-    system: PoissonSystem,
-    edit_t: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
-    config: DeformConfig,
-    sds_term,
-    frame_hook,
-    checkpoint: Path | None,
-    progress: bool,
-) -> None:
-    """Run (the rest of) one stage of Alg. 1, updating ``state`` in place."""
+@dataclass
+class Problem:
+    """What Alg. 1 optimises: the mesh, the edit as used, its Poisson system and the targets as tensors."""
+
+    mesh: Mesh
+    """The source (after ``drop_floating``), normalised units."""
+    edit: Edit
+    """The edit as given (on ``mesh``'s vertices): the handle error is measured on it."""
+    edit_used: Edit
+    """The edit as the optimiser uses it (region handles/anchors grown per the config)."""
+    system: PoissonSystem
+    """Eqn. 4 prefactorised for ``edit_used``'s anchors."""
+    handle_ids: torch.Tensor
+    """K_h as indices (H,)."""
+    T_h: torch.Tensor
+    """(H, 3) handle targets."""
+    T_a: torch.Tensor
+    """(A, 3) anchor targets, in the order of ``system.anchor_ids``."""
+
+
+@dataclass
+class _Run:
+    """The fixed context of the stages of one run (what every iteration reads, nothing it changes)."""
+
+    problem: Problem
+    config: DeformConfig
+    checkpoint: Path | None
+    frame_hook: object | None
+    progress: bool
+
+
+def build_problem(mesh: Mesh, edit: Edit, config: DeformConfig) -> Problem:
+    """Drop floating pieces if asked, grow regions, factorise Eqn. 4 (``config`` resolved)."""
+    if config.drop_floating:
+        mesh, old_to_new = drop_small_components(mesh, edit.anchor_ids)
+        edit = remap_edit(edit, old_to_new)
+    used = prepare_edit(mesh, edit, config)
+    device = torch.device(config.device)
+    system = PoissonSystem(mesh.V, mesh.F, used.anchor_ids, anchor_weight=config.anchor_weight,
+                           planar=config.dim == "2d" and mesh.is_planar, device=device)
+    as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float64, device=device)  # noqa: E731
+    return Problem(mesh=mesh, edit=edit, edit_used=used, system=system,
+                   handle_ids=torch.as_tensor(used.handle_ids, device=device),
+                   T_h=as_tensor(used.handle_targets), T_a=as_tensor(used.anchor_targets))
+
+
+def _run_stage(run: _Run, stage: int, iterations: int, state: _State, sds_term) -> None:
+    """Run (the rest of) one stage of Alg. 1, updating ``state`` in place; checkpoints on the way."""
     from apap_mi.progress import progress_bar
 
-    h_ids, T_h, T_a = edit_t
+    config = run.config
     J = state.J.detach().clone().requires_grad_(True)
     lr = config.lr_second if stage == 2 and config.lr_second is not None else config.lr
     opt = torch.optim.Adam([J], lr=lr)
     if state.optimizer is not None and state.stage == stage and state.iteration > 0:
         opt.load_state_dict(state.optimizer)
     start = state.iteration if state.stage == stage else 0
-    timer = _Timer()
-    for k, v in state.seconds.get(f"stage{stage}", {}).items():
-        if k != "total":
-            timer.seconds[k] = v
-    t0 = time.perf_counter() - state.seconds.get(f"stage{stage}", {}).get("total", 0.0)
-    bar = progress_bar(range(start, iterations), desc=f"stage {stage}", disable=not progress, initial=start,
+    timer, t0 = _resumed_timer(state, stage)
+    bar = progress_bar(range(start, iterations), desc=f"stage {stage}", disable=not run.progress, initial=start,
                        total=iterations, leave=True)
-    stepped = False
-    it = start
+    done = start  # iterations completed (stepped and recorded)
 
     def snapshot(next_it: int) -> None:
         state.J = J.detach().clone()
         state.stage, state.iteration = stage, next_it
         state.optimizer = opt.state_dict()
         state.seconds[f"stage{stage}"] = {**timer.seconds, "total": time.perf_counter() - t0}
+        if run.checkpoint is not None:
+            save_state(run.checkpoint, state, config)
 
     try:
         for it in bar:
-            stepped = False
-            gen = _iteration_generator(config.seed, stage, it)
-            with timer("solve"):
-                V = system.solve(J, T_a)
-                L_h = handle_loss(V, h_ids, T_h)
-            L_sds = sds_term(V, it, gen, timer) if sds_term is not None else torch.zeros((), dtype=V.dtype)
-            loss = config.w_h * L_h + config.w_sds * L_sds
-            opt.zero_grad(set_to_none=True)
-            with timer("backward"):
-                loss.backward()
-            _check_finite(it, stage, {"L_h": L_h, "L_sds": L_sds}, J, checkpoint)
-            with timer("step"):
-                opt.step()
-            stepped = True
+            V, l_h, l_sds = _iteration(run, stage, it, J, opt, sds_term, timer)
+            done = it + 1
             state.history["stage"].append(stage)
-            l_h, l_sds = float(L_h.detach()), float(L_sds.detach())
             state.history["L_h"].append(l_h)
             state.history["L_sds"].append(l_sds)
             bar.set_postfix(L_h=f"{l_h:.2e}", SDS=f"{l_sds:.2e}", refresh=False)
-            if frame_hook is not None and config.frame_every and (it + 1) % config.frame_every == 0:
-                frame_hook(stage, it + 1, V.detach())
-            if checkpoint is not None and config.checkpoint_every and (it + 1) % config.checkpoint_every == 0:
-                snapshot(it + 1)
-                save_state(checkpoint, state, config)
+            if run.frame_hook is not None and config.frame_every and done % config.frame_every == 0:
+                run.frame_hook(stage, done, V.detach())
+            if run.checkpoint is not None and config.checkpoint_every and done % config.checkpoint_every == 0:
+                snapshot(done)
     except KeyboardInterrupt:
-        # Leave a resumable state at the last iteration boundary (history is appended after the step).
-        snapshot(it + 1 if stepped else it)
-        if checkpoint is not None:
-            save_state(checkpoint, state, config)
+        snapshot(done)  # a resumable state at the last iteration boundary
         bar.close()
         raise
     bar.close()
     snapshot(iterations)
-    if checkpoint is not None:
-        save_state(checkpoint, state, config)
+
+
+def _resumed_timer(state: _State, stage: int) -> tuple["_Timer", float]:
+    """A timer that continues the stage's saved times, and the start time that continues its total."""
+    saved = state.seconds.get(f"stage{stage}", {})
+    timer = _Timer()
+    timer.seconds.update({k: v for k, v in saved.items() if k != "total"})
+    return timer, time.perf_counter() - saved.get("total", 0.0)
+
+
+def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, timer) -> tuple[torch.Tensor, float, float]:
+    """One Adam step of w_h L_h + w_sds L_SDS on J; returns (V before the step, L_h, L_SDS)."""
+    p, config = run.problem, run.config
+    gen = _iteration_generator(config.seed, stage, it)
+    with timer("solve"):
+        V = p.system.solve(J, p.T_a)
+        L_h = handle_loss(V, p.handle_ids, p.T_h)
+    L_sds = sds_term(V, it, gen, timer) if sds_term is not None else torch.zeros((), dtype=V.dtype)
+    loss = config.w_h * L_h + config.w_sds * L_sds
+    opt.zero_grad(set_to_none=True)
+    with timer("backward"):
+        loss.backward()
+    _check_finite(it, stage, {"L_h": L_h, "L_sds": L_sds}, J, run.checkpoint)
+    with timer("step"):
+        opt.step()
+    return V, float(L_h.detach()), float(L_sds.detach())
 
 
 def sds_with_t_max(sds, t_max: float):
@@ -347,111 +382,121 @@ def deform(
 
 
 def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
+    """Alg. 1 as its steps: problem, prior, renderers, instance adaptation, stages, outputs."""
     from apap_mi import outputs
 
     config = config.resolved(mesh, edit)
-    if config.drop_floating:
-        mesh, old_to_new = drop_small_components(mesh, edit.anchor_ids)
-        edit = remap_edit(edit, old_to_new)
-    edit_used = prepare_edit(mesh, edit, config)
-    device = torch.device(config.device)
     out = Path(out_dir) if out_dir is not None else None
     checkpoint = out / "state.pt" if out is not None else None
     if resume and (checkpoint is None or not checkpoint.exists()):
         raise DeformError(f"--resume: {checkpoint} not found; start the run without --resume")
-
-    system = PoissonSystem(mesh.V, mesh.F, edit_used.anchor_ids, anchor_weight=config.anchor_weight,
-                           planar=config.dim == "2d" and mesh.is_planar, device=device)
-    # PoissonSystem sorts its anchors: align the targets with that order.
-    order = np.argsort(edit_used.anchor_ids, kind="stable")
-    T_a = torch.as_tensor(edit_used.anchor_targets[order], dtype=torch.float64, device=device)
-    h_ids = torch.as_tensor(edit_used.handle_ids, device=device)
-    T_h = torch.as_tensor(edit_used.handle_targets, dtype=torch.float64, device=device)
-
-    # -- prior (its working size sets the render preset) and renderer ---------------------------
-    if config.runs_second_stage and prior is None:
-        from apap_mi.prior.factory import load_prior
-
-        prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
-    if config.runs_second_stage and config.sds_t_max is not None:
-        prior = copy.copy(prior)  # the caller's prior keeps its own settings (the copy shares the weights)
-        prior.sds = sds_with_t_max(prior.sds, config.sds_t_max)
-    if config.resolution is None:
-        size = getattr(prior, "image_size", None) if prior is not None else None
-        config = dataclasses.replace(config, resolution=2 * size if size else 256)
+    problem = build_problem(mesh, edit, config)
+    prior = configured_prior(config, prior)
+    config = config.resolved(problem.mesh, edit, prior)  # the preset's resolution may depend on the prior's size
+    if config.resolution is None and config.runs_second_stage:
+        raise DeformError(f"prior {getattr(prior, 'name', config.prior)!r} has no image_size: give --resolution")
     if out is not None:  # only now: a bad mesh, edit or model must not cost the previous run's files
         out.mkdir(parents=True, exist_ok=True)
         outputs.remove_previous_outputs(out, keep_state=resume)
-    renderer = pictures = None  # renderer: what the prior sees, in config.look; pictures: summary.png, optim.gif
+    renderer, pictures = build_renderers(problem.mesh, config, pictures_needed=out is not None)
+    lora_info = None
+    if config.runs_second_stage and config.lora:
+        lora_info = _instance_adaptation(prior, renderer, problem.mesh, config, out, progress)
+    state = load_state(checkpoint, config, problem.system.device) if resume else initial_state(problem, config)
+    frames = outputs.FrameRecorder(out / "frames", pictures) if out is not None and config.frame_every else None
+    run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress)
+    optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None)
+    result = _result(problem, config, state)
+    if out is not None:
+        sds = dataclasses.asdict(prior.sds) if config.runs_second_stage and getattr(prior, "sds", None) else None
+        outputs.write_all(out, problem.mesh, problem.edit, result, pictures, frames,
+                          prior_name=getattr(prior, "name", config.prior), lora_info=lora_info, sds=sds)
+    return result
+
+
+def configured_prior(config: DeformConfig, prior=None):
+    """The prior of the SecondStage (None without one): ``prior`` or the config's, with its SDS settings.
+
+    A ``sds_t_max`` acts on a shallow copy, so the caller's prior keeps its settings (the copy shares
+    the weights).
+    """
+    if not config.runs_second_stage:
+        return prior
+    if prior is None:
+        from apap_mi.prior.factory import load_prior
+
+        prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
+    if config.sds_t_max is not None:
+        prior = copy.copy(prior)
+        prior.sds = sds_with_t_max(prior.sds, config.sds_t_max)
+    return prior
+
+
+def build_renderers(mesh: Mesh, config: DeformConfig, pictures_needed: bool):
+    """(renderer of what the prior sees, in ``config.look``, or None; renderer of the pictures or None).
+
+    The pictures reuse the prior's renderer when it has their look and at least their resolution.
+    """
+    from apap_mi import outputs
+
+    renderer = pictures = None
     if config.runs_second_stage:
         from apap_mi.render import Renderer
 
         if config.look == "unlit" and config.dim == "3d" and not mesh.has_texture and mesh.colors is None:
             warnings.warn(f"mesh '{mesh.name}' has neither a texture nor vertex colours: its unlit renders are flat "
                           "silhouettes, so the prior sees nothing of its shape inside the outline; consider "
-                          "look='shaded' (--look shaded)", stacklevel=3)
+                          "look='shaded' (--look shaded)", stacklevel=4)
         renderer = Renderer(mesh, views=config.dim, resolution=config.resolution, spp=config.spp,
                             look=config.look, variant=config.variant)
-    if out is not None:
+    if pictures_needed:
         look = outputs.picture_look(mesh, config.look, config.dim)
-        if renderer is not None and renderer.look == look and config.picture_resolution <= config.resolution:
+        if renderer is not None and renderer.look == look and config.picture_resolution <= renderer.resolution:
             pictures = renderer
         else:
-            pictures = outputs.picture_renderer(mesh, config.dim, max(config.picture_resolution, config.resolution),
+            pictures = outputs.picture_renderer(mesh, config.dim, max(config.picture_resolution, config.resolution or 0),
                                                 look=look, spp=config.spp, variant=config.variant)
+    return renderer, pictures
 
-    lora_info = None
-    if config.runs_second_stage and config.lora:
-        lora_info = _instance_adaptation(prior, renderer, mesh, config, out, progress)
 
-    # -- initial state -----------------------------------------------------------------------
-    if resume:
-        state = load_state(checkpoint, config, device)
+def initial_state(problem: Problem, config: DeformConfig) -> _State:
+    """J_0 of the run (Table 1's FirstStage variants) and the stage it starts in."""
+    system, device = problem.system, problem.system.device
+    if config.init == "lh" or config.stages == "second":
+        J_init = system.J0
+    elif config.init == "poisson":
+        J_init = torch.as_tensor(poisson_init(problem.mesh, problem.edit_used, system.G, system.M),
+                                 dtype=torch.float64, device=device)
     else:
-        if config.init == "lh" or config.stages == "second":
-            J_init = system.J0
-        elif config.init == "poisson":
-            J_init = torch.as_tensor(poisson_init(mesh, edit_used, system.G, system.M), dtype=torch.float64, device=device)
-        else:
-            J_init = torch.as_tensor(arap_init(mesh, edit_used, system.G), dtype=torch.float64, device=device)
-        first_stage = config.runs_first_stage and config.init == "lh"
-        state = _State(J=J_init, stage=1 if first_stage else 2, iteration=0, optimizer=None)
+        J_init = torch.as_tensor(arap_init(problem.mesh, problem.edit_used, system.G), dtype=torch.float64, device=device)
+    first_stage = config.runs_first_stage and config.init == "lh"
+    return _State(J=J_init, stage=1 if first_stage else 2, iteration=0, optimizer=None)
 
-    frames = outputs.FrameRecorder(out / "frames", pictures) if out is not None and config.frame_every else None
-    frame_hook = frames.add if frames is not None else None
-    edit_t = (h_ids, T_h, T_a)
 
+def optimise(run: _Run, state: _State, sds_term) -> None:
+    """The FirstStage (L_h) and the SecondStage (L_h + L_SDS) from wherever ``state`` stands."""
     if state.stage == 1:
-        _run_stage(1, config.iters_first, state, system, edit_t, config, None, frame_hook, checkpoint, progress)
+        _run_stage(run, 1, run.config.iters_first, state, None)
         state.stage, state.iteration, state.optimizer = 2, 0, None
-    if config.runs_second_stage and state.stage == 2:
-        sds_term = _make_sds_term(renderer, prior, config, device)
-        _run_stage(2, config.iters_second, state, system, edit_t, config, sds_term, frame_hook, checkpoint, progress)
+    if sds_term is not None and state.stage == 2:
+        _run_stage(run, 2, run.config.iters_second, state, sds_term)
 
-    with torch.no_grad():
-        V = system.solve(state.J, T_a)
-    V_np = V.cpu().numpy()
+
+def _result(problem: Problem, config: DeformConfig, state: _State) -> Result:
+    """The final solve, checked (finite, of a sane size) before anything is written."""
     from apap_mi.checks import check_deformed
 
-    check_deformed(mesh.V, V_np, what="the deformation")  # finite and of a sane size, before write_all
-    result = Result(
-        mesh=mesh.with_vertices(V_np),
-        J=state.J,
-        edit=edit_used,
-        config=config,
-        history=state.history,
-        seconds=state.seconds,
-        handle_error_before=handle_error(mesh.V, edit.handle_ids, edit.handle_targets),
-        handle_error_after=handle_error(V_np, edit.handle_ids, edit.handle_targets),
-    )
-    if out is not None:
-        sds = dataclasses.asdict(prior.sds) if config.runs_second_stage and hasattr(prior, "sds") else None
-        outputs.write_all(out, mesh, edit, result, pictures, frames, prior_name=getattr(prior, "name", config.prior),
-                          lora_info=lora_info, sds=sds)
-    return result
+    with torch.no_grad():
+        V = problem.system.solve(state.J, problem.T_a).cpu().numpy()
+    check_deformed(problem.mesh.V, V, what="the deformation")
+    edit = problem.edit
+    return Result(mesh=problem.mesh.with_vertices(V), J=state.J, edit=problem.edit_used, config=config,
+                  history=state.history, seconds=state.seconds,
+                  handle_error_before=handle_error(problem.mesh.V, edit.handle_ids, edit.handle_targets),
+                  handle_error_after=handle_error(V, edit.handle_ids, edit.handle_targets))
 
 
-def _make_sds_term(renderer, prior, config: DeformConfig, device):
+def _make_sds_term(renderer, prior, config: DeformConfig):
     """L_SDS(R(V, C_i)) for a view sampled uniformly per iteration, over a random background."""
 
     def sds_term(V: torch.Tensor, it: int, gen: torch.Generator, timer) -> torch.Tensor:
@@ -461,7 +506,7 @@ def _make_sds_term(renderer, prior, config: DeformConfig, device):
         with timer("render"):
             rgb, _ = renderer(V.float(), view=view, seed=render_seed, background=background.to(V.device), need_mask=False)
         with timer("prior"):
-            image = rgb.permute(2, 0, 1)[None].to(device)
+            image = rgb.permute(2, 0, 1)[None].to(config.device)
             L_sds = prior.sds_loss(image, generator=gen)
         return L_sds
 

@@ -106,7 +106,7 @@ def test_second_stage_gradient_reaches_J_and_L_h_stays_bounded():
     cfg = DeformConfig(resolution=32, spp=2).resolved(m, e)
     used = prepare_edit(m, e, cfg)
     system = PoissonSystem(m.V, m.F, used.anchor_ids)
-    term = _make_sds_term(Renderer(m, views="2d", resolution=32, spp=2), prior, cfg, "cpu")
+    term = _make_sds_term(Renderer(m, views="2d", resolution=32, spp=2), prior, cfg)
     J = system.J0.clone().requires_grad_(True)
     L = term(system.solve(J), 0, torch.Generator().manual_seed(0), _Timer())
     L.backward()

@@ -6,7 +6,7 @@ import scipy.sparse as sp
 import torch
 
 from apap_mi.geometry import PoissonSystem, grad, jacobians, laplacian, mass
-from apap_mi.geometry.mesh import double_areas
+from apap_mi.geometry.mesh import MeshError, double_areas
 from conftest import grid_mesh, sphere_mesh
 
 
@@ -156,3 +156,20 @@ def test_script_exits_without_leak_reports(tmp_path, release):
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert ("nanobind: leaked" in run.stderr) is not release, run.stderr
+
+
+def test_anchor_targets_follow_the_callers_order():
+    """Anchors given unsorted: targets are read in that order (a permuted call gives the same V*)."""
+    m = grid_mesh(6)
+    anchors = [30, 0, 17]
+    T = torch.as_tensor(m.V[anchors] + [[0.1, 0.0, 0.0], [0.0, -0.05, 0.0], [0.0, 0.0, 0.0]])
+    a = PoissonSystem(m.V, m.F, anchors)
+    np.testing.assert_array_equal(a.anchor_positions.numpy(), m.V[anchors])
+    perm = [2, 0, 1]
+    b = PoissonSystem(m.V, m.F, [anchors[i] for i in perm])
+    Va, Vb = a.solve(a.J0, T), b.solve(b.J0, T[perm])
+    torch.testing.assert_close(Va, Vb, rtol=0, atol=1e-12)
+    # negative control: the same targets in the other order are a different edit
+    assert (a.solve(a.J0, T[perm]) - Va).abs().max() > 1e-3
+    with pytest.raises(MeshError, match="listed twice"):
+        PoissonSystem(m.V, m.F, [0, 30, 0])

@@ -67,7 +67,7 @@ def test_poisson_init_meets_handles_at_start_of_second_stage():
         used = prepare_edit(m, e, cfg)
         system = PoissonSystem(m.V, m.F, used.anchor_ids)
         J = torch.as_tensor(poisson_init(m, used, system.G, system.M))
-        V = system.solve(J, torch.as_tensor(used.anchor_targets[np.argsort(used.anchor_ids)])).numpy()
+        V = system.solve(J, torch.as_tensor(used.anchor_targets)).numpy()
         np.testing.assert_allclose(V[used.handle_ids], used.handle_targets, atol=1e-8)
         np.testing.assert_allclose(V[used.anchor_ids], used.anchor_targets, atol=1e-8)
 

@@ -21,47 +21,63 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
+FROM_OTHER_FLAGS = ("object_name",)
+"""DeformConfig fields set through a flag of the mesh and edit group (``--object``)."""
 
-    g = p.add_argument_group("optimisation (defaults: the paper's)")
-    g.add_argument("--prior", choices=PRIORS, default="tiny", help="image prior (default: the embedded 'tiny')")
-    g.add_argument("--model", help="Stable Diffusion model id or local diffusers folder (--prior sd)")
-    g.add_argument("--dim", choices=("auto", "2d", "3d"), default="auto")
-    g.add_argument("--init", choices=INITS, default="lh", help="FirstStage variant (Table 1 ablation)")
-    g.add_argument("--stages", choices=STAGES, default="both", help="'first' = L_h only, 'second' = SecondStage only")
-    g.add_argument("--no-lora", dest="lora", action="store_false", help="skip the instance adaptation")
-    g.add_argument("--iters-first", type=int, help="M (default 300)")
-    g.add_argument("--iters-second", type=int, help="N (default 700 for 2D, 1000 for 3D)")
-    g.add_argument("--lora-steps", type=int, help="LoRA steps (default 60 for 2D, 200 for 3D)")
-    g.add_argument("--lr", type=float, help="Adam learning rate of both stages (default 1e-3)")
-    g.add_argument("--lr-second", type=float, help="Adam learning rate of the SecondStage (default: --lr)")
-    g.add_argument("--sds-t-max", type=float,
-                   help="upper end of the SDS timestep range, a fraction of the prior's steps (default: 0.98)")
-    g.add_argument("--w-sds", type=float)
-    g.add_argument("--w-h", type=float)
-    g.add_argument("--look", choices=LOOKS, default="unlit",
-                   help="renders the prior sees: 'unlit' (the paper's) or 'shaded' (for meshes without texture)")
-    g.add_argument("--resolution", type=int, help="render resolution (default: the prior's preset)")
-    g.add_argument("--spp", type=int)
-    g.add_argument("--seed", type=int)
-    g.add_argument("--device", help="torch device, e.g. cuda (also selects cuda_ad_rgb)")
-    g.add_argument("--checkpoint-every", type=int)
-    g.add_argument("--frame-every", type=int)
-    g.add_argument("--picture-resolution", type=int, help="resolution of summary.png and optim.gif (default 256)")
-    g.add_argument("--drop-floating", action="store_true", help="drop components without anchors instead of failing")
-    g.add_argument("--deterministic", action="store_true", help="bitwise reproducible runs (Dr.Jit on one thread)")
+
+def add_config_arguments(p: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
+    """One flag per :class:`DeformConfig` field, with the field's docstring as help; no default restated.
+
+    Every flag defaults to None (left out: the config's own default or its preset applies). A bool
+    field that is True by default becomes ``--no-NAME``, one that is False ``--NAME``, one that is
+    None ``--NAME/--no-NAME``.
+    """
+    from apap_mi.config import DeformConfig, field_docs
+
+    g = p.add_argument_group("optimisation (defaults: the paper's; presets in apap_mi.presets)")
+    docs = field_docs(DeformConfig)
+    for f in dataclasses.fields(DeformConfig):
+        if f.name in FROM_OTHER_FLAGS or f.name in skip:
+            continue
+        _add_field_flag(g, f, docs.get(f.name, ""))
+
+
+def _add_field_flag(g, f: dataclasses.Field, doc: str) -> None:
+    from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
+    from apap_mi.presets import FIELDS as PRESET_FIELDS
+    from apap_mi.presets import describe
+
+    choices = {"prior": PRIORS, "init": INITS, "stages": STAGES, "look": LOOKS, "dim": ("auto", "2d", "3d")}
+    flag = "--" + f.name.replace("_", "-")
+    kind = str(f.type).replace(" | None", "").replace("None | ", "")
+    if f.name in PRESET_FIELDS:
+        default = f"preset: {describe(f.name)}"
+    elif f.default is None:
+        default = None
+    else:
+        default = f"default: {f.default}"
+    text = (doc + (f" ({default})" if default else "")).replace("%", "%%")
+    if kind == "bool":
+        if f.default is True:
+            g.add_argument("--no-" + f.name.replace("_", "-"), dest=f.name, action="store_const", const=False,
+                           default=None, help="turn off: " + doc)
+        elif f.default is False:
+            g.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=text)
+        else:
+            g.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
+        return
+    types = {"int": int, "float": float, "str": str}
+    if kind not in types:
+        raise TypeError(f"DeformConfig.{f.name}: no command-line type for {f.type!r}")
+    g.add_argument(flag, dest=f.name, type=types[kind], choices=choices.get(f.name), default=None, help=text)
 
 
 def config_from_args(args: argparse.Namespace):
+    """The DeformConfig of the flags that were given (the others keep the config's defaults)."""
     from apap_mi.config import DeformConfig
 
     names = {f.name for f in dataclasses.fields(DeformConfig)}
-    given = {k: v for k, v in vars(args).items() if k in names and v is not None}
-    for flag in ("drop_floating", "deterministic"):
-        if not given.get(flag):
-            given.pop(flag, None)
-    return DeformConfig(**given)
+    return DeformConfig(**{k: v for k, v in vars(args).items() if k in names and v is not None})
 
 
 COMMAND_FILE = "command.json"

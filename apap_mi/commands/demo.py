@@ -19,16 +19,20 @@ def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="run the main job on the shipped sample", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--prior", choices=("tiny", "none"), default="tiny", help="default: the embedded prior")
-    p.add_argument("--iters-first", type=int, help="M (default 300)")
-    p.add_argument("--iters-second", type=int, help="N (default 700)")
-    p.add_argument("--lora-steps", type=int, help="LoRA steps (default 60)")
-    p.add_argument("--seed", type=int, default=0)
+    from apap_mi.presets import preset
+
+    sample = preset("tiny", "2d")  # the sample is a 2D mesh
+    p.add_argument("--iters-first", type=int, help=f"M (preset: {sample.iters_first})")
+    p.add_argument("--iters-second", type=int, help=f"N (preset: {sample.iters_second})")
+    p.add_argument("--lora-steps", type=int, help=f"LoRA steps (preset: {sample.lora_steps})")
+    p.add_argument("--seed", type=int, help="seed of every random choice (default: DeformConfig's)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from apap_mi.baselines import run_arap_to_folder
-    from apap_mi.deform import DeformConfig, deform
+    from apap_mi.config import DeformConfig
+    from apap_mi.deform import deform
     from apap_mi.edit import read_edit_json
     from apap_mi.geometry import load_mesh
 
@@ -36,8 +40,8 @@ def run(args: argparse.Namespace) -> int:
     mesh = load_mesh(src / "mesh.obj")
     edit = read_edit_json(src / "edit.json", mesh)
     overrides = {k: v for k, v in (("iters_first", args.iters_first), ("iters_second", args.iters_second),
-                                   ("lora_steps", args.lora_steps)) if v is not None}
-    config = DeformConfig(prior=args.prior, seed=args.seed, **overrides)
+                                   ("lora_steps", args.lora_steps), ("seed", args.seed)) if v is not None}
+    config = DeformConfig(prior=args.prior, **overrides)
     print(f"[apap-mi demo] {mesh.name}: {len(mesh.V)} vertices, {len(mesh.F)} faces, prior '{args.prior}'")
     t0 = time.perf_counter()
     result = deform(mesh, edit, config, out_dir=args.out)

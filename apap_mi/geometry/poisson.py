@@ -110,7 +110,8 @@ class PoissonSystem:
     Args:
         V0: (V, 3) source positions (normalised units).
         F: (F, 3) faces.
-        anchor_ids: (V_a,) indices of the anchor vertices K_a (at least one per connected component).
+        anchor_ids: (V_a,) indices of the anchor vertices K_a (at least one per connected component),
+            each once. Anchor targets (``solve``'s T_a, ``anchor_positions``) follow this order.
         anchor_weight: lambda of Eqn. 3.
         planar: keep z = 0 (2D meshes); defaults to "all of V0 has z = 0".
         backend: "auto" (cholespy, scipy fallback with a warning), "cholespy" or "scipy".
@@ -131,11 +132,13 @@ class PoissonSystem:
     ):
         V0 = np.asarray(V0, dtype=np.float64)
         F = np.asarray(F, dtype=np.int64)
-        anchor_ids = np.unique(np.asarray(anchor_ids, dtype=np.int64).reshape(-1))
+        anchor_ids = np.asarray(anchor_ids, dtype=np.int64).reshape(-1)
         if len(anchor_ids) == 0:
             raise MeshError("at least one anchor vertex is needed: without anchors V is defined up to a translation")
         if anchor_ids.min() < 0 or anchor_ids.max() >= len(V0):
             raise MeshError(f"anchor indices must lie in [0, {len(V0)}), got {anchor_ids.min()}..{anchor_ids.max()}")
+        if len(np.unique(anchor_ids)) != len(anchor_ids):
+            raise MeshError("an anchor vertex is listed twice; list each once (its target goes in the same row)")
         if anchor_weight <= 0:
             raise ValueError(f"anchor_weight (lambda) must be > 0, got {anchor_weight}")
         check_anchored_components(F, len(V0), anchor_ids)

@@ -292,11 +292,19 @@ class TrainState:
     evals: list[dict] = field(default_factory=list)
 
 
-def _ema_update(ema, model, decay: float) -> None:
-    for e, p in zip(ema.parameters(), model.parameters()):
-        e.lerp_(p.detach(), 1.0 - decay)
-    for e, b in zip(ema.buffers(), model.buffers()):
-        e.copy_(b)
+@dataclass
+class _Run:
+    """What the training loop updates: the UNet, its EMA (the weights that ship), AdamW, the learning-rate
+    schedule and the one generator that draws batches, class dropout, timesteps, noise, backgrounds and
+    flips; with the schedule's alpha_bar (T,) on ``device``."""
+
+    unet: torch.nn.Module
+    ema: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    gen: torch.Generator
+    alphas_cumprod: torch.Tensor
+    device: torch.device
 
 
 def train(
@@ -319,10 +327,26 @@ def train(
     ``on_checkpoint(step, ema_unet)`` runs after each checkpoint (e.g. to draw a sample grid).
     ``data_info`` (how the data was made) is recorded in ``final/config.json``.
     """
-    from apap_mi.progress import progress_bar
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _check_data(data, model_cfg)
+    run = _new_run(model_cfg, cfg, torch.device(device))
+    state = _resume_or_begin(run, out / CHECKPOINT_FILE, model_cfg, cfg, resume)
+    end = cfg.steps if stop_after is None else min(cfg.steps, state.step + stop_after)
+
+    def checkpoint() -> None:
+        _checkpoint(out, run, state, model_cfg, cfg, data, heldout)
+
+    _optimise(run, state, data, end, model_cfg, cfg, checkpoint, on_checkpoint, progress)
+    if state.step % cfg.checkpoint_every and state.step != cfg.steps:  # a pause between checkpoints
+        checkpoint()
+    if state.step == cfg.steps:
+        save_tiny(out / "final", model_cfg, run.ema, extra=_summary(state, run.ema, cfg, data, heldout, data_info))
+    return state
+
+
+def _check_data(data: RenderSet, model_cfg: TinyPriorConfig) -> None:
+    """Raise unless ``data`` has the model's categories and image size and at least one image."""
     if data.categories != model_cfg.categories:
         raise ValueError(f"data categories {data.categories} differ from the model's {model_cfg.categories}")
     if data.image_size != model_cfg.image_size:
@@ -330,8 +354,10 @@ def train(
                          f"regenerate the data or set image_size={data.image_size}")
     if len(data) == 0:
         raise ValueError("no training images")
-    device = torch.device(device)
 
+
+def _new_run(model_cfg: TinyPriorConfig, cfg: TrainConfig, device: torch.device) -> _Run:
+    """A fresh run at step 0: seeded UNet, its EMA copy, AdamW with warm-up + cosine, seeded generator."""
     unet = build_unet(model_cfg, cfg.seed).to(device).train()
     ema = build_unet(model_cfg, cfg.seed).to(device).eval()
     ema.load_state_dict(unet.state_dict())
@@ -339,80 +365,112 @@ def train(
     opt = torch.optim.AdamW(unet.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: lr_factor(k, cfg))
     gen = torch.Generator().manual_seed(cfg.seed)
-    state = TrainState()
     alphas_cumprod = build_scheduler(model_cfg).alphas_cumprod.to(device, torch.float32)
+    return _Run(unet, ema, opt, sched, gen, alphas_cumprod, device)
 
-    ckpt_path = out / CHECKPOINT_FILE
-    if resume:
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}; start without --resume")
-        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
-        if ck["model_config"] != model_cfg.to_dict() or ck["train_config"] != _cfg_dict(cfg):
-            raise ValueError(
-                f"{ckpt_path} was written with other settings; resume with the same flags or use a new --out.\n"
-                f"checkpoint model: {ck['model_config']}\nnow: {model_cfg.to_dict()}\n"
-                f"checkpoint train: {ck['train_config']}\nnow: {_cfg_dict(cfg)}"
-            )
-        unet.load_state_dict(ck["unet"])
-        ema.load_state_dict(ck["ema"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["lr_scheduler"])
-        gen.set_state(ck["generator"])
-        state = TrainState(**ck["state"])
-    elif ckpt_path.exists():
-        raise FileExistsError(f"{ckpt_path} exists: pass --resume to continue it, or choose a new --out")
 
-    images = torch.from_numpy(data.images)
-    masks = torch.from_numpy(data.masks)
-    labels = torch.from_numpy(data.labels)
-    T = model_cfg.num_train_timesteps
-    end = cfg.steps if stop_after is None else min(cfg.steps, state.step + stop_after)
+def _resume_or_begin(run: _Run, ckpt_path: Path, model_cfg: TinyPriorConfig, cfg: TrainConfig,
+                     resume: bool) -> TrainState:
+    """With ``resume``, load the checkpoint into ``run`` (same settings required) and return its state;
+    otherwise the state of step 0, refusing to overwrite an existing checkpoint."""
+    if not resume:
+        if ckpt_path.exists():
+            raise FileExistsError(f"{ckpt_path} exists: pass --resume to continue it, or choose a new --out")
+        return TrainState()
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}; start without --resume")
+    ck = torch.load(ckpt_path, map_location=run.device, weights_only=False)
+    if ck["model_config"] != model_cfg.to_dict() or ck["train_config"] != _cfg_dict(cfg):
+        raise ValueError(
+            f"{ckpt_path} was written with other settings; resume with the same flags or use a new --out.\n"
+            f"checkpoint model: {ck['model_config']}\nnow: {model_cfg.to_dict()}\n"
+            f"checkpoint train: {ck['train_config']}\nnow: {_cfg_dict(cfg)}"
+        )
+    run.unet.load_state_dict(ck["unet"])
+    run.ema.load_state_dict(ck["ema"])
+    run.opt.load_state_dict(ck["optimizer"])
+    run.sched.load_state_dict(ck["lr_scheduler"])
+    run.gen.set_state(ck["generator"])
+    return TrainState(**ck["state"])
+
+
+def _optimise(run: _Run, state: TrainState, data: RenderSet, end: int, model_cfg: TinyPriorConfig,
+              cfg: TrainConfig, checkpoint: Callable[[], None],
+              on_checkpoint: Callable[[int, torch.nn.Module], None] | None, progress: bool) -> None:
+    """Steps from ``state.step`` up to ``end``, with a checkpoint every ``cfg.checkpoint_every`` and at the last."""
+    from apap_mi.progress import progress_bar
+
+    images, masks, labels = (torch.from_numpy(a) for a in (data.images, data.masks, data.labels))
     bar = progress_bar(total=cfg.steps, initial=state.step, desc="train-prior", disable=not progress)
     t_start = time.perf_counter() - state.seconds
     while state.step < end:
-        idx = torch.randint(0, len(data), (cfg.batch_size,), generator=gen)
-        x0 = composite_batch(images[idx], masks[idx], gen, cfg.flip).to(device)
-        y = labels[idx].clone()
-        y[torch.rand((cfg.batch_size,), generator=gen) < cfg.class_dropout] = model_cfg.null_class
-        t = torch.randint(0, T, (cfg.batch_size,), generator=gen)
-        eps = torch.randn(x0.shape, generator=gen)
-        x_t = add_noise(x0, eps.to(device), alphas_cumprod[t.to(device)])
-        loss = F_nn.mse_loss(unet(x_t, t.to(device), class_labels=y.to(device)).sample, eps.to(device))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(unet.parameters(), cfg.grad_clip_norm)
-        opt.step()
-        sched.step()
+        loss = _step(run, images, masks, labels, model_cfg, cfg)
         state.step += 1
-        if cfg.ema_decay > 0:
-            _ema_update(ema, unet, min(cfg.ema_decay, (1 + state.step) / (10 + state.step)))
-        else:
-            ema.load_state_dict(unet.state_dict())
-        state.train_loss.append(float(loss.item()))
+        _follow_ema(run, cfg, state.step)
+        state.train_loss.append(loss)
         state.seconds = time.perf_counter() - t_start
         bar.update(1)
-        bar.set_postfix(loss=f"{np.mean(state.train_loss[-50:]):.4f}", lr=f"{sched.get_last_lr()[0]:.1e}", refresh=False)
+        bar.set_postfix(loss=f"{np.mean(state.train_loss[-50:]):.4f}", lr=f"{run.sched.get_last_lr()[0]:.1e}", refresh=False)
         if state.step % cfg.checkpoint_every == 0 or state.step == cfg.steps:
-            _checkpoint(out, unet, ema, opt, sched, gen, state, model_cfg, cfg, data, heldout, alphas_cumprod)
+            checkpoint()
             if on_checkpoint is not None:
-                on_checkpoint(state.step, ema)
+                on_checkpoint(state.step, run.ema)
     bar.close()
-    if state.step % cfg.checkpoint_every and state.step != cfg.steps:  # a pause between checkpoints
-        _checkpoint(out, unet, ema, opt, sched, gen, state, model_cfg, cfg, data, heldout, alphas_cumprod)
-    if state.step == cfg.steps:
-        summary = {
-            "steps": state.step, "batch_size": cfg.batch_size, "minutes": state.seconds / 60,
-            "seconds_per_step": state.seconds / max(1, state.step),
-            "train_images": len(data), "heldout_images": 0 if heldout is None else len(heldout),
-            "final_eval": state.evals[-1] if state.evals else None,
-            "parameters": sum(p.numel() for p in ema.parameters()),
-            "train_config": _cfg_dict(cfg),
-            "seeds": {"train": [TRAIN_SEEDS.start, TRAIN_SEEDS.stop], "reference": [REFERENCE_SEEDS.start, REFERENCE_SEEDS.stop]},
-        }
-        if data_info is not None:
-            summary["data"] = data_info
-        save_tiny(out / "final", model_cfg, ema, extra=summary)
-    return state
+
+
+def _step(run: _Run, images: torch.Tensor, masks: torch.Tensor, labels: torch.Tensor,
+          model_cfg: TinyPriorConfig, cfg: TrainConfig) -> float:
+    """One AdamW step on the epsilon MSE of a random batch (composited, class dropout); the batch's loss.
+
+    Random draws from ``run.gen``, in this order: image indices, backgrounds and flips, dropout, t, eps.
+    """
+    device = run.device
+    idx = torch.randint(0, len(images), (cfg.batch_size,), generator=run.gen)
+    x0 = composite_batch(images[idx], masks[idx], run.gen, cfg.flip).to(device)
+    y = labels[idx].clone()
+    y[torch.rand((cfg.batch_size,), generator=run.gen) < cfg.class_dropout] = model_cfg.null_class
+    t = torch.randint(0, model_cfg.num_train_timesteps, (cfg.batch_size,), generator=run.gen)
+    eps = torch.randn(x0.shape, generator=run.gen)
+    x_t = add_noise(x0, eps.to(device), run.alphas_cumprod[t.to(device)])
+    loss = F_nn.mse_loss(run.unet(x_t, t.to(device), class_labels=y.to(device)).sample, eps.to(device))
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(run.unet.parameters(), cfg.grad_clip_norm)
+    run.opt.step()
+    run.sched.step()
+    return float(loss.item())
+
+
+def _follow_ema(run: _Run, cfg: TrainConfig, step: int) -> None:
+    """The EMA after ``step`` steps, decay min(ema_decay, (1 + k) / (10 + k)); a plain copy when ema_decay is 0."""
+    if cfg.ema_decay > 0:
+        _ema_update(run.ema, run.unet, min(cfg.ema_decay, (1 + step) / (10 + step)))
+    else:
+        run.ema.load_state_dict(run.unet.state_dict())
+
+
+def _ema_update(ema, model, decay: float) -> None:
+    for e, p in zip(ema.parameters(), model.parameters()):
+        e.lerp_(p.detach(), 1.0 - decay)
+    for e, b in zip(ema.buffers(), model.buffers()):
+        e.copy_(b)
+
+
+def _summary(state: TrainState, ema: torch.nn.Module, cfg: TrainConfig, data: RenderSet,
+             heldout: RenderSet | None, data_info: dict | None) -> dict:
+    """What ``final/config.json`` records about the finished run."""
+    summary = {
+        "steps": state.step, "batch_size": cfg.batch_size, "minutes": state.seconds / 60,
+        "seconds_per_step": state.seconds / max(1, state.step),
+        "train_images": len(data), "heldout_images": 0 if heldout is None else len(heldout),
+        "final_eval": state.evals[-1] if state.evals else None,
+        "parameters": sum(p.numel() for p in ema.parameters()),
+        "train_config": _cfg_dict(cfg),
+        "seeds": {"train": [TRAIN_SEEDS.start, TRAIN_SEEDS.stop], "reference": [REFERENCE_SEEDS.start, REFERENCE_SEEDS.stop]},
+    }
+    if data_info is not None:
+        summary["data"] = data_info
+    return summary
 
 
 def _cfg_dict(cfg: TrainConfig) -> dict:
@@ -421,17 +479,19 @@ def _cfg_dict(cfg: TrainConfig) -> dict:
     return d
 
 
-def _checkpoint(out, unet, ema, opt, sched, gen, state, model_cfg, cfg, data, heldout, alphas_cumprod) -> None:
+def _checkpoint(out: Path, run: _Run, state: TrainState, model_cfg: TinyPriorConfig, cfg: TrainConfig,
+                data: RenderSet, heldout: RenderSet | None) -> None:
+    """Evaluate the EMA (once per step), write ``checkpoint.pt`` atomically, append to log.jsonl, redraw loss.png."""
     record = {"step": state.step, "minutes": state.seconds / 60,
               "train_loss_mean50": float(np.mean(state.train_loss[-50:]))}
     if not state.evals or state.evals[-1]["step"] != state.step:
-        record["train_eval"] = evaluate_loss(ema, alphas_cumprod, data, cfg.eval_timesteps, cfg.eval_images)
+        record["train_eval"] = evaluate_loss(run.ema, run.alphas_cumprod, data, cfg.eval_timesteps, cfg.eval_images)
         if heldout is not None and len(heldout):
-            record["heldout_eval"] = evaluate_loss(ema, alphas_cumprod, heldout, cfg.eval_timesteps, cfg.eval_images)
+            record["heldout_eval"] = evaluate_loss(run.ema, run.alphas_cumprod, heldout, cfg.eval_timesteps, cfg.eval_images)
         state.evals.append(record)
     ck = {
-        "unet": unet.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
-        "lr_scheduler": sched.state_dict(), "generator": gen.get_state(), "state": asdict(state),
+        "unet": run.unet.state_dict(), "ema": run.ema.state_dict(), "optimizer": run.opt.state_dict(),
+        "lr_scheduler": run.sched.state_dict(), "generator": run.gen.get_state(), "state": asdict(state),
         "model_config": model_cfg.to_dict(), "train_config": _cfg_dict(cfg),
     }
     tmp = out / (CHECKPOINT_FILE + ".tmp")

@@ -1,0 +1,108 @@
+"""Defaults live once, in apap_mi.presets: the paper's values for SD, filled by resolved(), read by every layer."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from pathlib import Path
+
+import pytest
+
+from apap_mi.config import DeformConfig, field_docs
+from apap_mi.presets import FIELDS, PRESETS, describe, preset
+from conftest import grid_mesh, sphere_mesh
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_stable_diffusion_presets_are_the_papers():
+    """Supplementary Sec. B: M = 300; N = 700 (2D) / 1000 (3D); LoRA 60 / 200 steps; 512 px; regions in 2D."""
+    two, three = preset("sd", "2d"), preset("sd", "3d")
+    assert (two.iters_first, two.iters_second, two.lora_steps, two.resolution, two.region_handles) == (300, 700, 60, 512, True)
+    assert (three.iters_first, three.iters_second, three.lora_steps, three.resolution, three.region_handles) == (
+        300, 1000, 200, 512, False)
+    assert two.lr_second is None and two.sds_t_max is None and three.lr_second is None and three.sds_t_max is None
+
+
+def test_every_preset_field_is_left_none_by_the_config():
+    defaults = {f.name: f.default for f in dataclasses.fields(DeformConfig)}
+    assert set(FIELDS) <= set(defaults)
+    assert all(defaults[name] is None for name in FIELDS), {n: defaults[n] for n in FIELDS if defaults[n] is not None}
+
+
+@pytest.mark.parametrize("prior, dim", sorted(PRESETS))
+def test_resolved_fills_from_the_preset(prior, dim):
+    mesh = grid_mesh(4) if dim == "2d" else sphere_mesh(1)
+    from apap_mi.edit import Edit
+
+    edit = Edit([0], mesh.V[[0]], [1], mesh.V[[1]])
+
+    class Sized:
+        image_size = 48
+
+    cfg = DeformConfig(prior=prior).resolved(mesh, edit, prior=Sized())
+    p = preset(prior, dim)
+    for name in FIELDS:
+        expected = getattr(p, name)
+        if name == "resolution" and expected is None:
+            expected = 2 * Sized.image_size
+        assert getattr(cfg, name) == expected, name
+    # a value given by the user wins over the preset (negative control of the fill)
+    assert DeformConfig(prior=prior, iters_second=7, region_handles=not p.region_handles).resolved(
+        mesh, edit).iters_second == 7
+
+
+def test_unknown_preset_names_the_known_ones():
+    with pytest.raises(KeyError, match="sd/2d"):
+        preset("dalle", "2d")
+
+
+def test_describe_lists_values_per_dimension():
+    assert describe("iters_second", "sd") == "700 (2D) / 1000 (3D)"
+    assert describe("iters_first") == "300"
+
+
+# Phrases that restate a preset's number as a default, e.g. "default 700", "700 for 2D", "60 / 200".
+_NUMBERS = sorted({str(getattr(p, f)) for p in PRESETS.values() for f in ("iters_second", "lora_steps")})
+_RESTATED = re.compile(
+    r"(default|None\s*[:\-]>?|None:)[^\n\"']{0,30}\b(" + "|".join(_NUMBERS) + r")\b"
+    r"|\b(" + "|".join(_NUMBERS) + r")\b\s*(\(2D\)|in 2D|for 2D|/ ?\d+)"
+)
+
+
+def _layer_files():
+    files = sorted((ROOT / "apap_mi").rglob("*.py")) + sorted((ROOT / "experiments").glob("*.py"))
+    return [f for f in files if f.name != "presets.py"]
+
+
+def test_no_layer_restates_a_preset():
+    found = []
+    for path in _layer_files():
+        for n, line in enumerate(path.read_text().splitlines(), start=1):
+            if _RESTATED.search(line):
+                found.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()}")
+    assert not found, "read these from apap_mi.presets instead:\n" + "\n".join(found)
+
+
+def test_the_check_finds_a_restated_default():
+    """Negative control: the pattern of the test above catches the phrasings that drifted before."""
+    for line in ('help="N (default 700 for 2D, 1000 for 3D)"', '"""LoRA steps (None: 60 in 2D, 200 in 3D)."""',
+                 "f\"N = {fmt(d['iters_second'], '700 (2D) / 1000 (3D)')}\""):
+        assert _RESTATED.search(line), line
+    assert not _RESTATED.search("N: SecondStage iterations of L_h + L_SDS; None -> from the preset.")
+
+
+def test_every_deform_flag_has_help_and_no_default_of_its_own():
+    from apap_mi.cli import build_parser
+
+    parser = build_parser()
+    deform = next(a for a in parser._actions if a.dest == "command").choices["deform"]
+    config_fields = {f.name for f in dataclasses.fields(DeformConfig)}
+    docs = field_docs(DeformConfig)
+    seen = set()
+    for action in deform._actions:
+        if action.dest in config_fields and action.dest != "object_name":  # --object: its own help
+            seen.add(action.dest)
+            assert action.help and docs[action.dest].split()[0] in action.help.replace("turn off: ", ""), action.dest
+            assert action.default is None, f"--{action.dest} restates a default: {action.default!r}"
+    assert seen == config_fields - {"object_name"}  # --object sets object_name (mesh and edit group)
