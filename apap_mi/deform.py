@@ -34,6 +34,11 @@ from apap_mi.metrics import handle_error
 
 
 
+class StopRequested(KeyboardInterrupt):
+    """Raised when ``deform``'s ``on_iteration`` callback asks to stop: handled like Ctrl-C (the state at
+    the last iteration boundary is saved, so the run can be resumed)."""
+
+
 class DeformError(UserError, RuntimeError):
     """The optimisation cannot go on (non-finite values, bad configuration); the message says why."""
 
@@ -220,6 +225,7 @@ class _Run:
     checkpoint: Path | None
     frame_hook: object | None
     progress: bool
+    on_iteration: object | None = None
 
 
 def build_problem(mesh: Mesh, edit: Edit, config: DeformConfig) -> Problem:
@@ -273,6 +279,8 @@ def _run_stage(run: _Run, stage: int, iterations: int, state: _State, sds_term) 
                 run.frame_hook(stage, done, V.detach())
             if run.checkpoint is not None and config.checkpoint_every and done % config.checkpoint_every == 0:
                 snapshot(done)
+            if run.on_iteration is not None and run.on_iteration(stage, done, V.detach()):
+                raise StopRequested(f"stopped by the caller at stage {stage}, iteration {done}")
     except KeyboardInterrupt:
         snapshot(done)  # a resumable state at the last iteration boundary
         bar.close()
@@ -357,10 +365,14 @@ def deform(
     resume: bool = False,
     progress: bool = True,
     prior=None,
+    on_iteration=None,
 ) -> Result:
     """Deform ``mesh`` by ``edit`` with Alg. 1; writes the outputs into ``out_dir`` when given.
 
     ``prior`` overrides the prior named in the config (an :class:`apap_mi.prior.Prior` instance).
+    ``on_iteration(stage, iteration, V)`` (V: (N, 3) torch tensor, normalised units, before that
+    iteration's step) is called after every iteration, e.g. for a live preview; returning True stops
+    the run as Ctrl-C does (:class:`StopRequested`; ``out_dir/state.pt`` then resumes it).
     With ``resume``, ``out_dir/state.pt`` is continued to the same result as an uninterrupted run
     (bitwise with ``config.deterministic``).
     """
@@ -371,7 +383,7 @@ def deform(
         if threads is not None:
             torch.set_num_threads(threads)
         with _DrJitThreads(1 if config.deterministic else None):
-            return _deform(mesh, edit, config, out_dir, resume, progress, prior)
+            return _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration)
     finally:
         torch.set_num_threads(previous)
         # Matplotlib's mathtext (log-axis tick labels in loss.png) raises and catches pyparsing exceptions
@@ -381,7 +393,7 @@ def deform(
         gc.collect()
 
 
-def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
+def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=None) -> Result:
     """Alg. 1 as its steps: problem, prior, renderers, instance adaptation, stages, outputs."""
     from apap_mi import outputs
 
@@ -404,7 +416,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior) -> Result:
         lora_info = _instance_adaptation(prior, renderer, problem.mesh, config, out, progress)
     state = load_state(checkpoint, config, problem.system.device) if resume else initial_state(problem, config)
     frames = outputs.FrameRecorder(out / "frames", pictures) if out is not None and config.frame_every else None
-    run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress)
+    run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress, on_iteration)
     optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None)
     result = _result(problem, config, state)
     if out is not None:

@@ -306,3 +306,22 @@ def test_cli_resume_from_folder_alone(inputs, monkeypatch):
     r = json.loads((out / "report.json").read_text())
     assert r["iterations"]["first"] == 12
     assert cli(["deform", "--edit", str(d / "edit.json")]) == 2  # "give MESH and --out DIR", one line
+
+
+def test_on_iteration_sees_every_iteration_and_can_stop_a_resumable_run(inputs, tmp_path):
+    """The live-preview hook: called once per iteration with V; returning True stops like Ctrl-C."""
+    from apap_mi.deform import StopRequested
+
+    m, e, _ = inputs
+    cfg = DeformConfig(prior="none", iters_first=10, frame_every=0, picture_resolution=32)
+    seen = []
+    deform(m, e, cfg, progress=False, on_iteration=lambda s, i, V: seen.append((s, i, tuple(V.shape))))
+    assert seen == [(1, i, (len(m.V), 3)) for i in range(1, 11)]
+    with pytest.raises(StopRequested):
+        deform(m, e, cfg, out_dir=tmp_path / "run", progress=False, on_iteration=lambda s, i, V: i == 4)
+    state = torch.load(tmp_path / "run" / "state.pt", weights_only=False)
+    assert (state["stage"], state["iteration"]) == (1, 4)
+    r = deform(m, e, cfg, out_dir=tmp_path / "run", resume=True, progress=False)
+    full = deform(m, e, cfg, progress=False)
+    assert len(r.history["L_h"]) == 10
+    np.testing.assert_allclose(r.history["L_h"], full.history["L_h"], rtol=1e-6)
