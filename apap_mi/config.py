@@ -39,8 +39,7 @@ class DeformConfig:
     lr_second: float | None = None
     """Adam learning rate of the SecondStage; None -> from the preset (None there: ``lr``). Adam normalises each entry's step (at
     most about lr per iteration), so where L_h is flat the SDS gradient moves J by up to this much
-    per iteration whatever w_sds is; w_sds only reweighs L_SDS where L_h also pulls. This, more
-    than w_sds, bounds how far a noisy prior can push the shape (experiments/results/sds_strength.md)."""
+    per iteration whatever w_sds is; w_sds only reweighs L_SDS where L_h also pulls."""
     look: str = "unlit"
     """Look of the renders the prior sees: 'unlit' (the paper's: the texture or vertex colours, no
     shading) or 'shaded' (diffuse, a key light and a dim environment). Unlit, a 3D mesh with neither
@@ -97,14 +96,13 @@ class DeformConfig:
     drop_floating: bool = False
     """Drop connected components that hold no anchor instead of stopping with an error."""
     torch_threads: int | None = None
-    """Torch intra-op threads during the run; None -> 1 with the embedded prior (its small kernels gain
-    nothing from more threads, and under load two threads made each SDS step 10-30x slower),
-    torch's own setting otherwise."""
+    """Torch intra-op threads during the run; None -> 1 with the embedded prior (its kernels are too
+    small to gain from more threads), torch's own setting otherwise."""
     deterministic: bool = False
     """Run Dr.Jit on one thread so the render gradients (float atomics) always sum in the same order:
     runs are then bitwise reproducible and --resume continues to exactly the uninterrupted result.
-    Off by default: with several threads results agree only to ~1e-7 per gradient, which Adam can
-    amplify on near-zero components, and one thread renders about half as fast on two cores."""
+    Off by default: with several threads the order of the sums varies (gradients agree to rounding,
+    which Adam can amplify on near-zero components), and one thread renders more slowly."""
 
     def validate(self) -> "DeformConfig":
         """Raise :class:`ConfigError` naming the first setting outside its range; returns ``self``."""

@@ -406,7 +406,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     prior = configured_prior(config, prior)
     config = config.resolved(problem.mesh, edit, prior)  # the preset's resolution may depend on the prior's size
     if config.resolution is None and config.runs_second_stage:
-        raise DeformError(f"prior {getattr(prior, 'name', config.prior)!r} has no image_size: give --resolution")
+        raise DeformError(f"prior {prior.name!r} has no image_size: give --resolution")
     if out is not None:  # only now: a bad mesh, edit or model must not cost the previous run's files
         out.mkdir(parents=True, exist_ok=True)
         outputs.remove_previous_outputs(out, keep_state=resume)
@@ -420,9 +420,9 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None)
     result = _result(problem, config, state)
     if out is not None:
-        sds = dataclasses.asdict(prior.sds) if config.runs_second_stage and getattr(prior, "sds", None) else None
+        sds = dataclasses.asdict(prior.sds) if config.runs_second_stage else None
         outputs.write_all(out, problem.mesh, problem.edit, result, pictures, frames,
-                          prior_name=getattr(prior, "name", config.prior), lora_info=lora_info, sds=sds)
+                          prior_name=prior.name if prior is not None else config.prior, lora_info=lora_info, sds=sds)
     return result
 
 

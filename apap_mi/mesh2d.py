@@ -251,11 +251,6 @@ def outline_rings(mask: np.ndarray, h: float, sigma: float, min_hole_area: float
     raise MeshError("the object's outline crosses itself at every sampling density; smooth or dilate the mask")
 
 
-def boundary_polygon(mask: np.ndarray, h: float, sigma: float) -> np.ndarray:
-    """(B, 2) outer outline of the mask: the first ring of :func:`outline_rings`."""
-    return outline_rings(mask, h, sigma)[0]
-
-
 def interior_samples(mask: np.ndarray, rings: list[np.ndarray], h: float) -> np.ndarray:
     """(I, 2) hexagonal lattice points of spacing h inside the outer ring, outside the holes, and at least
     h/2 from the mask's edge."""

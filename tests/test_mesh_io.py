@@ -8,7 +8,7 @@ import trimesh
 from PIL import Image
 
 from apap_mi.geometry import Mesh, MeshError, PoissonSystem, drop_small_components, load_mesh, save_obj
-from apap_mi.geometry.mesh import clean
+from apap_mi.geometry.mesh import Normalization, clean, normalize, unit_box
 from conftest import grid_mesh
 
 
@@ -89,6 +89,25 @@ def test_cleaning_reports_repairs(tmp_path):
     assert m.source_index[6] == -1
     # and the cleaned mesh is one component: one anchor suffices
     PoissonSystem(m.V, m.F, [0])
+
+
+def test_unit_box_is_the_one_normalisation():
+    """The box's centre goes to 0 and its largest side to 1; normalize() is that map, composed with the
+    mesh's earlier one; the xy columns give a planar shape's unit square."""
+    V = np.random.default_rng(0).uniform([-3, 1, 2], [5, 2, 2.5], (50, 3))
+    box = unit_box(V)
+    X = box.to_unit(V)
+    np.testing.assert_allclose([X.min(0)[0], X.max(0)[0]], [-0.5, 0.5], atol=1e-15)  # x is the longest side
+    np.testing.assert_allclose(0.5 * (X.min(0) + X.max(0)), 0, atol=1e-15)
+    np.testing.assert_allclose(box.to_input(X), V, atol=1e-13)
+    earlier = Normalization(center=np.array([1.0, -2.0, 0.5]), scale=4.0)
+    m = normalize(Mesh(V, [[0, 1, 2]], normalization=earlier))
+    np.testing.assert_array_equal(m.V, X)
+    np.testing.assert_allclose(m.normalization.to_input(m.V), earlier.to_input(V), atol=1e-13)
+    xy = unit_box(V[:, :2]).to_unit(V[:, :2])
+    assert np.ptp(xy, axis=0).max() == pytest.approx(1.0)
+    with pytest.raises(MeshError, match="mesh 'dot' has zero extent"):
+        normalize(Mesh(np.ones((3, 3)), [[0, 1, 2]], name="dot"))
 
 
 def test_floating_component_without_anchor_is_a_clear_error():

@@ -97,6 +97,16 @@ def test_seed_ranges_are_disjoint():
 
 
 # -- SDS --------------------------------------------------------------------------------------------
+def test_every_prior_carries_its_sds_settings():
+    """``Prior.sds`` is part of the interface: deform() reads and replaces it without guards."""
+    from apap_mi.prior.base import NoPrior, Prior
+    from apap_mi.prior.tiny import TinySDSConfig
+
+    assert Prior.__annotations__["sds"] in (SDSConfig, "SDSConfig")
+    assert type(TinyPrior.from_config(tiny_config()).sds) is TinySDSConfig
+    assert NoPrior().sds == SDSConfig() and NoPrior().sds is not NoPrior().sds  # one per instance
+
+
 def test_sds_gradient_matches_direct_computation():
     """d L / d image == 2 w(t)(eps_hat - eps) / numel, recomputed with separate cond/uncond UNet calls."""
     cfg = tiny_config()

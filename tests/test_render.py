@@ -403,6 +403,47 @@ def test_render_command_writes_png_and_exr(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------
+# sRGB transfer function
+
+SRGB_POINTS = [(0.0, 0.0), (1.0, 1.0), (0.0031308, 0.0404500), (0.18, 0.4613561), (0.5, 0.7353570),
+               (0.2140411, 0.5), (0.0010, 0.01292)]
+"""(linear, encoded) pairs of IEC 61966-2-1 (to 7 digits): the ends, the break point, 18% grey, linear 0.5,
+encoded 0.5 and a point on the straight segment."""
+
+
+def test_srgb_matches_the_standard_at_known_points_for_numpy_and_torch():
+    from apap_mi.render.srgb import linear_to_srgb, srgb_to_linear
+
+    lin, enc = (np.array(c) for c in zip(*SRGB_POINTS))
+    np.testing.assert_allclose(linear_to_srgb(lin), enc, atol=1e-7)
+    np.testing.assert_allclose(srgb_to_linear(enc), lin, atol=1e-7)
+    for dtype in (torch.float32, torch.float64):
+        out = linear_to_srgb(torch.tensor(lin, dtype=dtype))
+        assert isinstance(out, torch.Tensor) and out.dtype == dtype
+        np.testing.assert_allclose(out.numpy(), enc, atol=1e-6 if dtype == torch.float32 else 1e-7)
+        np.testing.assert_allclose(srgb_to_linear(torch.tensor(enc, dtype=dtype)).numpy(), lin, atol=1e-6)
+    x = np.linspace(-0.5, 1.5, 2001)
+    np.testing.assert_allclose(srgb_to_linear(linear_to_srgb(x)), np.clip(x, 0, 1), atol=1e-12)  # inverse on [0, 1]
+    # one formula for both kinds: float64 results agree up to the last bits of each library's pow
+    np.testing.assert_allclose(linear_to_srgb(torch.tensor(x)).numpy(), linear_to_srgb(x), rtol=1e-14, atol=0)
+
+
+def test_srgb_gradient_is_finite_and_the_module_loads_without_torch():
+    import subprocess
+    import sys
+
+    from apap_mi.render.srgb import linear_to_srgb
+
+    x = torch.tensor([0.0, 0.001, 0.5, 1.0], dtype=torch.float64, requires_grad=True)
+    (g,) = torch.autograd.grad(linear_to_srgb(x).sum(), x)
+    assert torch.isfinite(g).all()
+    assert g[0] == g[1] == 12.92  # the straight segment
+    np.testing.assert_allclose(g[2].item(), 1.055 / 2.4 * 0.5 ** (1 / 2.4 - 1), rtol=1e-12)
+    code = "import sys, apap_mi.render.srgb as s; s.linear_to_srgb([0.5]); assert 'torch' not in sys.modules, 'torch loaded'"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ------------------------------------------------------------------------------------------------
 # Input checks
 
 

@@ -38,9 +38,9 @@ def add_parser(subparsers) -> None:
 
 def linear_to_srgb8(image: np.ndarray) -> np.ndarray:
     """(H, W, 3) linear radiance -> uint8 sRGB (clipped to [0, 1] first)."""
-    x = np.clip(np.asarray(image, dtype=np.float64), 0.0, 1.0)
-    y = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-    return (y * 255.0 + 0.5).astype(np.uint8)
+    from apap_mi.render.srgb import linear_to_srgb
+
+    return (linear_to_srgb(image) * 255.0 + 0.5).astype(np.uint8)
 
 
 def write_image(image: np.ndarray, path: Path) -> Path:

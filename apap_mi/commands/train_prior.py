@@ -37,8 +37,8 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue DIR/checkpoint.pt (same flags required)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: on a shared 2-core "
-                   "machine two threads were 10x slower per step than one, from oversubscription)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the small model's "
+                   "kernels gain nothing from more)")
 
     g = p.add_argument_group("training")
     g.add_argument("--steps", type=int, default=t.steps, help=f"optimiser steps (default {t.steps})")

@@ -7,7 +7,8 @@ from importlib import import_module
 
 _WHERE = {
     **dict.fromkeys(["DEFAULT_COLOR", "Mesh", "MeshError", "Normalization", "clean", "double_areas",
-                     "drop_small_components", "face_components", "load_mesh", "normalize", "save_obj"], "mesh"),
+                     "drop_small_components", "face_components", "load_mesh", "normalize", "save_obj", "unit_box"],
+                    "mesh"),
     **dict.fromkeys(["flatten_jacobians", "grad", "jacobians", "laplacian", "mass"], "operators"),
     **dict.fromkeys(["PoissonSystem", "check_anchored_components"], "poisson"),
 }

@@ -158,67 +158,77 @@ def clean(mesh: Mesh, merge_tol: float = 1e-10) -> Mesh:
     ``merge_tol`` is relative to the bounding-box diagonal. Every repair is appended to ``mesh.log``.
     ``source_index`` is composed so indices of the original file still resolve.
     """
-    V, F = mesh.V, mesh.F.copy()
+    V, F, FTC, colors = mesh.V, mesh.F.copy(), mesh.FTC, mesh.colors
     log = list(mesh.log)
-    n_in = len(V)
-    src = mesh.source_index if mesh.source_index is not None else np.arange(n_in)
-
-    # 1. merge vertices at (numerically) the same position
+    src = mesh.source_index if mesh.source_index is not None else np.arange(len(V))
     diag = float(np.linalg.norm(np.ptp(V, axis=0))) or 1.0
-    q = np.round(V / (merge_tol * diag)).astype(np.int64) if merge_tol > 0 else V
-    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    n_merged = n_in - len(first)
-    if n_merged:
-        log.append(f"merged {n_merged} duplicate vertices")
-        F = inverse[F]
-        V = V[first]
-        colors = mesh.colors[first] if mesh.colors is not None else None
-        src_map = inverse
-    else:
-        colors = mesh.colors
-        src_map = np.arange(n_in)
 
-    # 2. degenerate faces: repeated index or zero area
-    FTC = mesh.FTC
-    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
-    area = double_areas(V, F)
-    zero_area = area <= 1e-14 * diag * diag
-    keep = ~(repeated | zero_area)
-    if (~keep).any():
-        log.append(f"dropped {int((~keep).sum())} degenerate faces")
-    # 3. duplicate faces (same vertex set, any orientation)
-    key = np.sort(F, axis=1)
-    _, first_face = np.unique(key[keep], axis=0, return_index=True)
-    kept_idx = np.flatnonzero(keep)
-    unique_mask = np.zeros(len(F), dtype=bool)
-    unique_mask[kept_idx[np.sort(first_face)]] = True
-    n_dup = int(keep.sum() - unique_mask.sum())
-    if n_dup:
-        log.append(f"dropped {n_dup} duplicate faces")
-    F = F[unique_mask]
-    FTC = FTC[unique_mask] if FTC is not None else None
+    src_map = np.arange(len(V))  # input vertex -> vertex after merging
+    merged = _merge_duplicate_vertices(V, merge_tol * diag)
+    if merged is not None:
+        first, src_map = merged
+        log.append(f"merged {len(V) - len(first)} duplicate vertices")
+        V, F = V[first], src_map[F]
+        colors = colors[first] if colors is not None else None
+
+    keep, n_degenerate, n_duplicate = _valid_faces(V, F, diag)
+    if n_degenerate:
+        log.append(f"dropped {n_degenerate} degenerate faces")
+    if n_duplicate:
+        log.append(f"dropped {n_duplicate} duplicate faces")
+    F = F[keep]
+    FTC = FTC[keep] if FTC is not None else None
     if len(F) == 0:
         raise MeshError(f"mesh '{mesh.name}' has no valid faces after removing degenerate ones")
 
-    # 4. unreferenced vertices
-    used = np.zeros(len(V), dtype=bool)
-    used[F.ravel()] = True
-    n_unused = int((~used).sum())
-    remap = -np.ones(len(V), dtype=np.int64)
-    remap[used] = np.arange(int(used.sum()))
-    if n_unused:
-        log.append(f"dropped {n_unused} unreferenced vertices")
-    V = V[used]
-    F = remap[F]
+    used, remap = _referenced_vertices(len(V), F)
+    if not used.all():
+        log.append(f"dropped {int((~used).sum())} unreferenced vertices")
+    V, F = V[used], remap[F]
     colors = colors[used] if colors is not None else None
 
-    # compose: input-file vertex -> cleaned vertex
-    idx = remap[src_map]
+    idx = remap[src_map]  # input-file vertex -> cleaned vertex
     source_index = np.where(src >= 0, idx[np.clip(src, 0, None)], -1)
     return dataclasses.replace(
         mesh, V=V, F=F, FTC=FTC, colors=colors, source_index=source_index, log=log
     )
+
+
+def _merge_duplicate_vertices(V: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices at the same position, rounded to a grid of spacing ``tol`` (exact when ``tol`` <= 0).
+
+    Returns ``(first, inverse)``: ``V[first]`` (K,) keeps one vertex per position and ``inverse`` (V,)
+    is each vertex's index among them; None when every vertex is distinct.
+    """
+    q = np.round(V / tol).astype(np.int64) if tol > 0 else V
+    _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
+    if len(first) == len(V):
+        return None
+    return first, inverse.reshape(-1)
+
+
+def _valid_faces(V: np.ndarray, F: np.ndarray, diag: float) -> tuple[np.ndarray, int, int]:
+    """(F,) bool mask of the faces to keep, and how many were degenerate and how many duplicates.
+
+    Degenerate: a repeated vertex index or an area below 1e-14 diag^2. Duplicate: the same vertex set as
+    an earlier face, in any orientation (the first one is kept).
+    """
+    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 2] == F[:, 0])
+    zero_area = double_areas(V, F) <= 1e-14 * diag * diag
+    valid = ~(repeated | zero_area)
+    _, first_face = np.unique(np.sort(F, axis=1)[valid], axis=0, return_index=True)
+    keep = np.zeros(len(F), dtype=bool)
+    keep[np.flatnonzero(valid)[np.sort(first_face)]] = True
+    return keep, int((~valid).sum()), int(valid.sum() - keep.sum())
+
+
+def _referenced_vertices(n_vertices: int, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``used`` (V,) bool, the vertices some face refers to, and ``remap`` (V,) their new indices (-1 if unused)."""
+    used = np.zeros(n_vertices, dtype=bool)
+    used[F.ravel()] = True
+    remap = -np.ones(n_vertices, dtype=np.int64)
+    remap[used] = np.arange(int(used.sum()))
+    return used, remap
 
 
 def drop_small_components(mesh: Mesh, keep_ids: np.ndarray) -> tuple[Mesh, np.ndarray]:
@@ -256,22 +266,33 @@ def drop_small_components(mesh: Mesh, keep_ids: np.ndarray) -> tuple[Mesh, np.nd
 # Normalisation
 
 
+def unit_box(V: np.ndarray, what: str = "the points") -> Normalization:
+    """The map of the bounding box of ``V`` (N, k) into the unit cube centred at the origin.
+
+    ``center`` is the box's centre and ``scale`` one over its largest side, so ``unit_box(V).to_unit(V)``
+    spans [-0.5, 0.5] along that side. Give ``V[:, :2]`` for the unit square of a planar shape. This is
+    the package's one definition of the unit-cube normalisation; :func:`normalize` composes it into
+    ``mesh.normalization``. Raises :class:`MeshError`, naming ``what``, when all points coincide.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    extent = float(np.max(hi - lo))
+    if not extent > 0:
+        raise MeshError(f"{what} has zero extent")
+    return Normalization(center=0.5 * (lo + hi), scale=1.0 / extent)
+
+
 def normalize(mesh: Mesh) -> Mesh:
-    """Scale and translate into the unit cube centred at the origin (largest extent = 1).
+    """Scale and translate into the unit cube centred at the origin (largest extent = 1, :func:`unit_box`).
 
     The composed transform back to the file's units is kept in ``normalization``.
     """
-    lo, hi = mesh.V.min(axis=0), mesh.V.max(axis=0)
-    extent = float(np.max(hi - lo))
-    if extent <= 0:
-        raise MeshError(f"mesh '{mesh.name}' has zero extent")
-    center = 0.5 * (lo + hi)
-    scale = 1.0 / extent
+    box = unit_box(mesh.V, what=f"mesh '{mesh.name}'")
     prev = mesh.normalization
     # input -> prev unit -> new unit: (prev.to_unit(x) - center) * scale
-    composed = Normalization(center=prev.to_input(center), scale=prev.scale * scale)
-    V = (mesh.V - center) * scale
-    if np.ptp(mesh.V[:, 2]) <= 1e-12 * extent:
+    composed = Normalization(center=prev.to_input(box.center), scale=prev.scale * box.scale)
+    V = box.to_unit(mesh.V)
+    if np.ptp(mesh.V[:, 2]) <= 1e-12 * float(np.max(np.ptp(mesh.V, axis=0))):
         V[:, 2] = 0.0  # planar input: keep it exactly in z = 0
     return dataclasses.replace(mesh, V=V, normalization=composed, log=list(mesh.log))
 

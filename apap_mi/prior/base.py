@@ -40,7 +40,7 @@ def guided_noise(eps_cond: torch.Tensor, eps_uncond: torch.Tensor, scale: float)
 
 
 def sds_gradient(eps_hat: torch.Tensor, eps: torch.Tensor, alpha_bar_t: torch.Tensor, clip: float) -> torch.Tensor:
-    """w(t) (eps_hat - eps) with w(t) = 1 - alpha_bar_t, NaNs zeroed, clamped to +-clip."""
+    """w(t) (eps_hat - eps) of Eqn. 6 with w(t) = 1 - alpha_bar_t, NaNs zeroed, clamped to +-clip."""
     g = (1.0 - alpha_bar_t) * (eps_hat - eps)
     g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
     return g.clamp(-clip, clip)
@@ -63,10 +63,14 @@ class Prior(abc.ABC):
     name: str = "prior"
     image_size: int = 64
     """Resolution (square) the prior works at; renders are resized to it."""
+    sds: SDSConfig
+    """The score distillation settings :meth:`sds_loss` uses (timestep range, guidance scale, clamp).
+    Every subclass sets it in ``__init__``; a caller may replace it for a run, e.g. with
+    ``dataclasses.replace(prior.sds, t_max=0.5)``."""
 
     @abc.abstractmethod
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Scalar SDS loss for (B, 3, H, W) images in [0, 1]; its gradient is the SDS gradient."""
+        """Scalar SDS loss for (B, 3, H, W) images in [0, 1]; its gradient is the SDS gradient of Eqn. 6."""
 
     def finetune(
         self,
@@ -98,6 +102,9 @@ class NoPrior(Prior):
     """The "none" prior: L_SDS = 0 (Alg. 1 reduces to the L_h optimisation)."""
 
     name = "none"
+
+    def __init__(self) -> None:
+        self.sds = SDSConfig()  # the interface's; L_SDS = 0 whatever it says
 
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return images.sum() * 0.0

@@ -44,7 +44,10 @@ _CONFIG_FIELDS = ("r", "lora_alpha", "target_modules", "init_lora_weights", "lor
 
 @dataclass
 class LoRATrainConfig:
-    """Instance adaptation settings (official APAP / diffusers DreamBooth-LoRA script defaults)."""
+    """Instance adaptation settings (official APAP / diffusers DreamBooth-LoRA script defaults).
+
+    The number of steps is not one of them: ``finetune(..., steps)`` takes it, and ``deform`` passes
+    ``DeformConfig.lora_steps`` (filled from :mod:`apap_mi.presets`)."""
 
     rank: int = 16
     """r of the rank decomposition (paper, supplementary Sec. B)."""
@@ -60,10 +63,6 @@ class LoRATrainConfig:
     """AdamW weight decay (the script's default)."""
     max_grad_norm: float = 1.0
     """Gradient norm clipping of the LoRA parameters (the script's default)."""
-    steps_2d: int = 60
-    """Steps for a 2D mesh (one front render)."""
-    steps_3d: int = 200
-    """Steps for a 3D mesh (the four canonical views)."""
 
     def __post_init__(self) -> None:
         if self.rank < 1:
@@ -167,7 +166,7 @@ def denoising_loss(
     alphas_cumprod: torch.Tensor,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """L = E_{t, eps} ||eps_hat(z_t; y, t) - eps||^2 (Sec. 3.2), one sample of (t, eps) per item, mean-reduced.
+    """L = E_{t, eps} ||eps_hat(z_t; y, t) - eps||^2 (Sec. 3.2, Eqn. 7), one sample of (t, eps) per item, mean-reduced.
 
     z0: (b, C, h, w); alphas_cumprod: (T,) of the training schedule; t ~ U{0, ..., T-1} as in training.
     Random draws, in this order: t (b,), eps (b, C, h, w), on the generator's device.

@@ -5,7 +5,7 @@ the same layout; it is looked up in the Hugging Face cache (``HF_HUB_CACHE``, el
 downloaded only when ``HF_HUB_OFFLINE`` is not set. When it cannot be found, ``ModelNotFoundError`` says
 where it looked and how to get it; there is no fallback to another prior.
 
-SDS (Eqn. 4), with the official settings (``SDSConfig``):
+SDS (Eqn. 6), with the official settings (``SDSConfig``):
 
     z   = E(resize_512(I) * 2 - 1) * scaling_factor          VAE posterior sample, differentiable in I
     z_t = sqrt(alpha_bar_t) z + sqrt(1 - alpha_bar_t) eps,   t ~ U[0.02 T, 0.98 T], eps ~ N(0, I)

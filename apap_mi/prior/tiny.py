@@ -1,12 +1,12 @@
 """The embedded prior: a small class-conditional pixel-space DDPM trained on APAP-Synth renders.
 
-The paper's prior (Stable Diffusion 2.1) cannot be downloaded here and costs about a minute per step
-on a CPU. This prior ships with the package (``apap_mi/data/tiny_prior/``), works directly on RGB
-pixels at ``image_size`` (48 by default), and is conditioned on the object category through a class
-embedding; the extra last class is the null class used for classifier-free guidance, as the empty
-prompt is for SD. One SDS step costs a few tens of milliseconds.
+A prior that runs on a CPU without a download, in place of the paper's (Stable Diffusion 2.1). It
+ships with the package (``apap_mi/data/tiny_prior/``), works directly on RGB pixels at ``image_size``
+(48 by default), and is conditioned on the object category through a class embedding; the extra last
+class is the null class used for classifier-free guidance, as the empty prompt is for SD. Its training,
+held-out losses and cost per SDS step are reported in ``experiments/results/prior_report.md``.
 
-SDS follows the paper's formula (Eqn. 3 with CFG, DreamFusion's w(t), the official clamp) through the
+SDS follows the paper's formula (Eqn. 6 with CFG, DreamFusion's w(t), the official clamp) through the
 shared helpers of :mod:`apap_mi.prior.base`; only the model and the image space differ from SD:
 ``x0 = 2 * image - 1`` replaces the VAE latent.
 """
@@ -43,18 +43,17 @@ FORMAT_VERSION = 1
 
 @dataclass
 class TinySDSConfig(SDSConfig):
-    """SDS settings of the embedded prior: the paper's form, with a guidance scale suited to this model.
+    """SDS settings of the embedded prior: the paper's form, with a guidance scale chosen for this model.
 
-    SD needs s = 100 because text conditioning is weak against its broad image distribution. This
-    model's class embedding separates its categories directly, and DDIM samples degrade beyond s ~ 3
-    (at s = 6 backgrounds turn grainy and outlines break up; ``experiments/prior_report.py`` draws
-    s = 0 / 3 / 6 side by side). At s = 3 the mean |w(t)(eps_hat - eps)| on held-out renders is 0.036
-    and the ±2 clamp never acts; at s = 100 it is 0.78 and the clamp cuts 9% of the entries. s is in
-    the official form eps_c + s (eps_c - eps_u), i.e. standard CFG weight 1 + s.
+    s is in the official form eps_c + s (eps_c - eps_u), i.e. standard CFG weight 1 + s. SD's s = 100
+    makes up for text conditioning that is weak against its broad image distribution; this model's
+    class embedding separates its categories directly, so it takes a much smaller s. The samples and
+    SDS gradient statistics per s that chose it are in ``experiments/results/prior_report.md``
+    (``prior_samples_guidance.png``).
     """
 
     guidance_scale: float = 3.0
-    """s for the embedded prior (see the class docstring); the prior report samples with it too."""
+    """s for the embedded prior (see the class docstring); :meth:`TinyPrior.sample` uses it too."""
 
 
 def default_weights_dir() -> Path:
@@ -176,7 +175,7 @@ class TinyPrior(Prior):
         return eps[:B], eps[B:]
 
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """SDS (Eqn. 3): grad = w(t) (eps_hat(x_t; y, t) - eps), w(t) = 1 - alpha_bar_t, clamped.
+        """SDS (Eqn. 6): grad = w(t) (eps_hat(x_t; y, t) - eps), w(t) = 1 - alpha_bar_t, clamped.
 
         images: (B, 3, H, W) in [0, 1] on the prior's device, resized to image_size. Returns the
         surrogate loss whose gradient w.r.t. x0 = 2 image - 1 is grad / x0.numel() (see sds_surrogate).
@@ -193,7 +192,7 @@ class TinyPrior(Prior):
         return sds_surrogate(x0, grad)
 
     def denoising_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Denoising loss (Sec. 3.2) of (B, 3, H, W) images in [0, 1] under the current category.
+        """Denoising loss (Sec. 3.2, Eqn. 7) of (B, 3, H, W) images in [0, 1] under the current category.
 
         One (t, eps) draw per image, as :func:`apap_mi.prior.lora.denoising_loss` (the LoRA objective).
         """

@@ -17,9 +17,8 @@ class TinyPriorConfig:
     categories: tuple[str, ...] = ("object",)
     """Category names; class i is categories[i], class len(categories) is the null (unconditional) class."""
     image_size: int = 48
-    """Square resolution the model works at; renders are resized to it (antialiased). Chosen for CPU
-    training: a batch-32 step of this UNet took 0.48 s at 48 px against 0.97 s at 64 px (same widths,
-    two idle cores); the shipped model trained 3,500 steps in 62 min on a shared 2-core machine."""
+    """Square resolution the model works at; renders are resized to it (antialiased). Small, so that
+    the model trains on a CPU (the shipped model's training time: ``experiments/results/prior_report.md``)."""
     block_out_channels: tuple[int, ...] = (16, 32, 64, 128)
     """UNet channel widths per resolution level (each level halves the resolution)."""
     layers_per_block: int = 1

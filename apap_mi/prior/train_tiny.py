@@ -126,9 +126,9 @@ def parts_mesh(family, params):
     Shows the same solid as ``family.build(params)`` from every view (visible surfaces of overlapping
     closed parts are those of their union) without the isotropic remeshing, which costs most of a
     build and changes only the tessellation (plus a bevel of about one remeshing edge length on
-    sharp corners). 2-5x faster, so training data can cover more shapes.
+    sharp corners), so rendering training data takes less time per shape.
     """
-    from apap_mi.synth import unit_frame
+    from apap_mi.geometry.mesh import unit_box
 
     parts = family.parts(params)
     Vs, Fs, labels, offset = [], [], [], 0
@@ -140,7 +140,7 @@ def parts_mesh(family, params):
         labels.append(np.full(len(V), i))
         offset += len(V)
     V = np.concatenate(Vs)
-    return family.mesh_from_raw(V, np.concatenate(Fs), np.concatenate(labels), parts, unit_frame(V))
+    return family.mesh_from_raw(V, np.concatenate(Fs), np.concatenate(labels), parts, unit_box(V))
 
 
 def synth_renderer(resolution: int, spp: int, kinds: tuple[str, ...] = ("2d", "3d"), exact: bool = True) -> RenderFn:

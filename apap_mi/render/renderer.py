@@ -4,19 +4,20 @@
 
 Gradients reach ``V`` from the interior of the image (texture moving with the surface) and from its
 outline (visibility), so boundary vertices move when the prior wants the silhouette to change.
-Design facts that decided this file (measured with Mitsuba 3.9 / Dr.Jit 1.5):
+How the scenes are set up, and why (Mitsuba 3.9 / Dr.Jit 1.5):
 
 - Only the projective integrators (``prb_projective``, ``direct_projective``) differentiate
   visibility; ``direct``/``prb`` give interior gradients only. ``sppi=0`` switches off indirect
-  (shadow) silhouettes, whose guiding structure re-JITs kernels every iteration and costs 40-50x.
+  (shadow) silhouettes, whose guiding structure would re-JIT kernels every iteration.
 - The unlit image is the emission at the first hit. ``direct_projective`` with its ``max_depth``
   set to 1 computes exactly that (its light and BSDF samples are masked off) in one AD pass;
   ``prb_projective`` with ``max_depth=1`` gives identical gradients but replays the path for
-  radiative backpropagation: 0.50 vs 0.69 CPU seconds per 256^2 iteration (5k faces, spp 4), against
-  0.20 for the plain ``direct`` integrator (``experiments/bench_render.py``, results/bench_render.json).
+  radiative backpropagation, which costs more per iteration; ``direct_projective`` is the default
+  (timings per integrator and resolution: ``experiments/results/bench_render.json``).
 - The film's reconstruction filter is a box: with ``sample_border=True`` (needed for meshes that
-  touch the frame) Gaussian and tent filters gave silhouette gradients 27% and 20% too large on a
-  translated square (box: within 0.3% of the analytic value). Anti-aliasing comes from the spp.
+  touch the frame) Gaussian and tent filters overestimate silhouette gradients; with the box they
+  match finite differences and the analytic value (``tests/test_render.py``). Anti-aliasing comes
+  from the spp.
 - Texcoords live per face corner (``corner_uv_texture``), so vertices are never split along UV
   seams: split vertices make every seam edge an open boundary that the integrator treats as outline.
 - Film alpha has no gradient w.r.t. vertices, so the coverage mask is a second scene (a twin mesh
@@ -24,7 +25,7 @@ Design facts that decided this file (measured with Mitsuba 3.9 / Dr.Jit 1.5):
 - The background of the unlit look is a ``constant`` emitter whose radiance is set before each
   render: no recompilation, and the silhouette gradient sees the true background colour.
 - Vertex normals are kept (smooth shading frames): with flat shading the projective integrators
-  returned wrong vertex gradients.
+  give wrong vertex gradients.
 
 ``mi.set_variant`` is process-wide state owned by Mitsuba: the constructor sets ``variant`` and
 each call sets it again if another part of the program changed it in between.
@@ -43,6 +44,7 @@ from apap_mi._llvm import require_libllvm
 from apap_mi.geometry.mesh import Mesh
 from apap_mi.options import LOOKS
 from apap_mi.render.cameras import FOV_X_DEG, Views, project, rig_views
+from apap_mi.render.srgb import linear_to_srgb, srgb_to_linear
 
 PROJECTIVE_INTEGRATORS = ("prb_projective", "direct_projective")
 PLAIN_INTEGRATORS = ("direct", "prb")  # interior gradients only (no silhouettes): for comparisons
@@ -77,18 +79,6 @@ def orient_faces(V: np.ndarray, F: np.ndarray, planar: bool) -> np.ndarray:
     return out
 
 
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    c = np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
-    """sRGB transfer function (IEC 61966-2-1) in torch; the pow branch is clamped so that its
-    gradient stays finite where the linear branch is the one selected."""
-    x = x.clamp(0.0, 1.0)
-    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.4) - 0.055)
-
-
 @dataclass
 class _Geometry:
     """The mesh as Mitsuba sees it: the mesh's own vertices (never split), faces turned to face the
@@ -116,11 +106,11 @@ def corner_uv_texture(mi, bitmap):
     """A Mitsuba texture that looks ``bitmap`` up at per-corner texcoords stored as face attributes.
 
     Mitsuba meshes hold one texcoord per vertex, so the usual way in is to split vertices along UV
-    seams. The projective integrators then see every seam edge as an open boundary, i.e. a silhouette:
-    on a 5 x 5 grid with seams the silhouette gradient's spread grew 2.5x and came out 6% too large
-    (Mitsuba issue 1648 reports the same). Instead the mesh keeps its vertices and carries
-    ``face_uva = (u0, v0, u1)``, ``face_uvb = (v1, u2, v2)``; without vertex texcoords Mitsuba sets
-    ``si.uv`` to the barycentric coordinates (b1, b2), which are differentiable w.r.t. the vertices, so
+    seams. The projective integrators then see every seam edge as an open boundary, i.e. a silhouette,
+    which adds noise and bias to the silhouette gradient (Mitsuba issue 1648). Instead the mesh keeps
+    its vertices and carries ``face_uva = (u0, v0, u1)``, ``face_uvb = (v1, u2, v2)``; without vertex
+    texcoords Mitsuba sets ``si.uv`` to the barycentric coordinates (b1, b2), which are differentiable
+    w.r.t. the vertices, so
 
         uv = b0 uv_0 + b1 uv_1 + b2 uv_2.
 
@@ -186,8 +176,7 @@ class Renderer:
             '3d' (front, right, left, back at radius 1.5). All look at the origin, +y up, with a
             horizontal field of view of 53.14 degrees.
         resolution: image side in pixels (square images). The paper renders 512^2 for Stable
-            Diffusion; on a CPU a smaller prior can work at 64-256 px at a fraction of the cost
-            (the cost grows with the pixel count, see ``experiments/bench_render.py``).
+            Diffusion; the cost grows with the pixel count.
         spp: samples per pixel, box-filtered: the anti-aliasing (the official code supersamples
             its rasteriser instead). 4 is enough for SDS, whose noise dominates; the
             silhouette gradient's noise falls as 1/sqrt(spp).
@@ -196,8 +185,8 @@ class Renderer:
             light, sRGB-encoded).
         variant: Mitsuba variant; 'llvm_ad_rgb' for torch tensors on the CPU, 'cuda_ad_rgb' for
             tensors on a CUDA device. Set process-wide (``mi.set_variant``).
-        integrator: 'direct_projective' (default: the fastest with silhouette gradients, measured),
-            'prb_projective' (the same gradients, slower here), or 'direct'/'prb' (no silhouette
+        integrator: 'direct_projective' (default: silhouette gradients in one AD pass),
+            'prb_projective' (the same gradients, path replay), or 'direct'/'prb' (no silhouette
             gradients; for comparisons only).
     """
 

@@ -9,7 +9,8 @@ in the parameters the template declares among:
     ground   height (y) of the mesh's lowest point, for templates with a ground plane
 
 Every other parameter (``spp``, ``width``, ``height``, ...) is passed through to ``mi.load_file``.
-Templates render linear radiance; write EXR as is and PNG through the sRGB transfer function.
+Templates render linear radiance; write EXR as is and PNG through the sRGB transfer function
+(:func:`apap_mi.render.srgb.linear_to_srgb`).
 """
 
 from __future__ import annotations
