@@ -106,8 +106,16 @@ def arap(mesh: Mesh, edit: Edit, max_iter: int = 10) -> Mesh:
     return mesh.with_vertices(V)
 
 
-def run_arap_to_folder(mesh: Mesh, edit: Edit, out, resolution: int = 256, max_iter: int = 10) -> dict:
-    """ARAP with the output files of a deformation run (deformed.obj, summary.png, report.json)."""
+def run_arap_to_folder(mesh: Mesh, edit: Edit, out, resolution: int = 256, max_iter: int = 10,
+                       config=None) -> tuple[Mesh, dict]:
+    """ARAP with the output files of a deformation run (deformed.obj, summary.png, report.json).
+
+    The constraints are the edit's as the APAP run with ``config`` uses them (region handles/anchors,
+    supplementary Sec. B: a fair comparison); ``config`` None: the paper's preset.
+    Returns the deformed mesh and the report (as written to ``out/report.json``).
+    """
+    from apap_mi.config import DeformConfig, prepare_edit
+
     import time
     from pathlib import Path
 
@@ -118,8 +126,7 @@ def run_arap_to_folder(mesh: Mesh, edit: Edit, out, resolution: int = 256, max_i
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     outputs.remove_previous_outputs(out, keep_state=True)
-    # The same region handles/anchors as APAP uses (supplementary Sec. B: fair comparison).
-    edit_used = edit.with_regions(mesh.V, handles=mesh.is_planar, anchors=True)
+    edit_used = prepare_edit(mesh, edit, (config or DeformConfig(prior="none")).resolved(mesh, edit))
     t0 = time.perf_counter()
     result = arap(mesh, edit_used, max_iter=max_iter)
     seconds = time.perf_counter() - t0
@@ -139,4 +146,4 @@ def run_arap_to_folder(mesh: Mesh, edit: Edit, out, resolution: int = 256, max_i
         "handle_error_after": handle_error(result.V, edit.handle_ids, edit.handle_targets),
     }
     outputs.atomic_write_json(out / "report.json", report)
-    return report
+    return result, report

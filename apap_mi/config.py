@@ -163,6 +163,17 @@ class DeformConfig:
         return self.stages in ("both", "first") or self.prior == "none"
 
 
+def prepare_edit(mesh: Mesh, edit: Edit, config: DeformConfig) -> Edit:
+    """The edit as the optimiser uses it: validated, with region handles/anchors per the resolved config.
+
+    The one place where the preset's region rule (the paper: handles grow in 2D only, anchors always)
+    meets an edit; ARAP uses it too, so both methods see the same constraints.
+    """
+    edit.validate(len(mesh.V))
+    edit = dataclasses.replace(edit, region_radius=config.region_radius)
+    return edit.with_regions(mesh.V, handles=bool(config.region_handles), anchors=config.region_anchors)
+
+
 def field_docs(cls) -> dict[str, str]:
     """{field name: its docstring} of a dataclass whose fields are documented by a string below them.
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from apap_mi.config import DeformConfig  # noqa: F401  (part of this module's API: deform(mesh, edit, DeformConfig(...)))
+from apap_mi.config import DeformConfig, prepare_edit  # noqa: F401  (this module's API: deform(mesh, edit, DeformConfig(...)))
 from apap_mi.edit import Edit
 from apap_mi.errors import UserError
 from apap_mi.geometry.mesh import Mesh, drop_small_components
@@ -328,13 +328,6 @@ def remap_edit(edit: Edit, old_to_new: np.ndarray) -> Edit:
     if np.any(h < 0) or np.any(a < 0):
         raise DeformError("a handle or anchor lies on a component that was dropped")
     return dataclasses.replace(edit, handle_ids=h, anchor_ids=a)
-
-
-def prepare_edit(mesh: Mesh, edit: Edit, config: DeformConfig) -> Edit:
-    """The edit as the optimiser uses it: validated, with region handles/anchors per the config."""
-    edit.validate(len(mesh.V))
-    edit = dataclasses.replace(edit, region_radius=config.region_radius)
-    return edit.with_regions(mesh.V, handles=bool(config.region_handles), anchors=config.region_anchors)
 
 
 class _DrJitThreads:

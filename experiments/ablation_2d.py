@@ -6,6 +6,7 @@ APAP-Synth edit. The table gives, per variant, k-NN GIQA and the APAP-Synth plau
 
     python experiments/ablation_2d.py            # 9 APAP-Synth 2D edits (one per category), embedded prior
     python experiments/ablation_2d.py --quick    # 2 edits, reduced iterations
+    python experiments/ablation_2d.py --from-json experiments/results/ablation_2d.json   # the table from its rows
 
 Runs are shared with ``table1_giqa.py`` when the settings match (same run folders), so running both
 costs only the two extra variants. Writes ``ablation_2d.{md,csv,json}`` and ``ablation_2d.png``.
@@ -19,6 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from apap_mi.synth.benchmark import BENCHMARK_SEED_START  # noqa: E402
 from experiments import common  # noqa: E402
 from experiments.common import Column  # noqa: E402
 
@@ -34,52 +36,69 @@ def parse(argv):
     common.add_synth_arguments(p)
     p.add_argument("--resolution-figure", type=int, default=160, help="pixels per figure cell (default 160)")
     common.add_settings_arguments(p, QUICK)
+    common.add_from_json_argument(p)
     return p.parse_args(argv)
 
 
-def main(argv=None) -> int:
-    args = parse(argv)
+COLUMNS = [Column("label", "Variant", "{}"), Column("n", "edits", "{}"), Column("giqa", "k-NN GIQA ↑", "{:.3f}"),
+           Column("handle_error", "handle err. ↓"), Column("iou_distance_to_intended", "1−IoU to intended ↓"),
+           Column("chamfer_to_intended", "Chamfer to intended ↓"), Column("family_distance", "dist. to family ↓"),
+           Column("wall_seconds", "s / edit", "{:.0f}")]
+METRIC_KEYS = ["giqa", "handle_error", "iou_distance_to_intended", "chamfer_to_intended", "family_distance",
+               "wall_seconds"]
+
+
+def run(args) -> tuple[dict, Path, Path | None]:
+    """Run (or resume) the batch, score GIQA and draw the grid: (data, stem, figure)."""
     settings = common.settings_from_args(args, QUICK)
     n = args.edits or (QUICK["edits"] if args.quick else FULL_EDITS)
     tasks = common.synth_tasks("2d", n, args.categories, planar_vertices=args.planar_vertices)
     root = args.runs / settings.tag()
     statuses = common.run_batch(tasks, METHOD_KEYS, settings, root, jobs=args.jobs, progress=args.progress)
-    keys = ["source", *METHOD_KEYS, "intended"]
-    rows = common.load_rows(root, tasks, keys)
+    rows = common.load_rows(root, tasks, ["source", *METHOD_KEYS, "intended"])
     extractor, ext_name = common.feature_extractor(args.features)
     refs = common.add_giqa(rows, root, common.reference_count(args, QUICK), extractor, ext_name)
-    metric_keys = ["giqa", "handle_error", "iou_distance_to_intended", "chamfer_to_intended", "family_distance",
-                   "wall_seconds"]
-    summary = common.summarise(rows, keys, metric_keys)
-    columns = [Column("label", "Variant", "{}"), Column("n", "edits", "{}"), Column("giqa", "k-NN GIQA ↑", "{:.3f}"),
-               Column("handle_error", "handle err. ↓"), Column("iou_distance_to_intended", "1−IoU to intended ↓"),
-               Column("chamfer_to_intended", "Chamfer to intended ↓"), Column("family_distance", "dist. to family ↓"),
-               Column("wall_seconds", "s / edit", "{:.0f}")]
-
     stem = common.output_stem(args.out, "ablation_2d", args.quick)
     figure = common.comparison_figure(root, tasks, METHOD_KEYS, stem.with_suffix(".png"), args.resolution_figure)
+    data = {"rows": rows, "settings": settings.describe(), "quick": args.quick, "references": refs,
+            "features": ext_name, "machine": common.machine(), "runs": str(root), "statuses": statuses}
+    return data, stem, figure
 
+
+def report(data: dict, figure: Path | None) -> tuple[list[tuple[str, str]], dict, list[dict]]:
+    """(sections of the Markdown, the JSON, the summary rows) of a batch's results ``data``."""
+    rows = data["rows"]
+    summary = common.summarise(rows, ["source", *METHOD_KEYS, "intended"], METRIC_KEYS)
+    n_edits = len({r["task"] for r in rows})
     notes = "\n".join([
-        f"- Inputs: {len(tasks)} APAP-Synth 2D edits (benchmark seeds from {common.BENCHMARK_SEED_START}).",
-        f"- Settings: {common.settings_text(settings, args.quick)}.",
-        f"- k-NN GIQA: k = 12, features `{ext_name}`, references "
-        + ", ".join(f"{k} ({v})" for k, v in refs.items()) + ". Mean over edits ± standard error.",
+        f"- Inputs: {n_edits} APAP-Synth 2D edits (benchmark seeds from {BENCHMARK_SEED_START}).",
+        f"- Settings: {common.settings_text(data['settings'], data['quick'])}.",
+        f"- k-NN GIQA: k = 12, features `{data['features']}`, references "
+        + ", ".join(f"{k} ({v})" for k, v in data["references"].items()) + ". Mean over edits ± standard error.",
         "- The paper shows this ablation as pictures only (supplementary); its Table 1 scores rows (1), (4), (5), (6).",
-        f"- Machine: {common.machine()['processor']}, {common.machine()['cpus']} CPUs.",
+        f"- Machine: {data['machine']['processor']}, {data['machine']['cpus']} CPUs.",
     ])
     failures = common.failure_lines(rows)
-    sections = [("", common.markdown_table(summary, columns)), ("Notes", notes)]
+    sections = [("", common.markdown_table(summary, COLUMNS)), ("Notes", notes)]
     if failures:
         sections.append(("Failed runs", failures))
     if figure is not None:
         sections.append(("Figure", f"![ablation grid]({figure.name})"))
-    data = {"summary": summary, "rows": rows, "settings": settings.describe(), "quick": args.quick,
-            "references": refs, "features": ext_name, "machine": common.machine(), "runs": str(root),
-            "statuses": statuses}
-    written = common.write_report(stem, "Ablation for 2D mesh editing", sections, data,
-                                  summary, columns)
-    print(common.markdown_table(summary, columns))
-    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure else [])))
+    stored = {"summary": summary, **{k: v for k, v in data.items() if k != "summary"}}
+    return sections, stored, summary
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.from_json:
+        data, stem = common.stored_data(args.from_json, args.out)
+        figure = common.stored_figure(args.from_json.with_suffix(".png"))
+    else:
+        data, stem, figure = run(args)
+    sections, stored, summary = report(data, figure)
+    written = common.write_report(stem, "Ablation for 2D mesh editing", sections, stored, summary, COLUMNS)
+    print(common.markdown_table(summary, COLUMNS))
+    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure and not args.from_json else [])))
     return 0
 
 

@@ -5,14 +5,15 @@ Two cases, each run in a fresh process so its peak memory is its own:
 - 2d: the APAP-Synth 2D table (benchmark seed 20000, edit 'taller'), about 5k faces;
 - 3d: the APAP-Synth 3D table (same seed and edit), about 11k faces.
 
-Alg. 1 runs with the paper's defaults (M = 300, N = 700 in 2D / 1000 in 3D, LoRA 60 / 200 steps, the
-embedded prior's render preset) unless flags reduce them. The table gives the LoRA time, each stage's
+Alg. 1 runs with the embedded prior's preset (``apap_mi.presets``: the paper's M, N and LoRA steps, the
+embedded prior's render resolution) unless flags reduce them. The table gives the LoRA time, each stage's
 total and its breakdown from ``report.json`` (solve / render / prior / backward / step), the whole
 ``deform`` call, and the peak resident memory of the process (``resource.getrusage``, which includes
 the interpreter, torch and Dr.Jit). Goals: 2D <= 5 min, 3D <= 10 min, <= 4 GB.
 
     python experiments/bench_deform.py                   # both cases, paper defaults
     python experiments/bench_deform.py --quick           # 20 + 20 iterations, 5 LoRA steps (a check)
+    python experiments/bench_deform.py --from-json experiments/results/bench_deform.json   # the table again
 
 Writes ``bench_deform.{md,json}`` (``bench_deform_quick.*`` with --quick) into ``--out``.
 """
@@ -100,22 +101,13 @@ def parse(argv):
     p.add_argument("--out", type=Path, default=common.RESULTS)
     p.add_argument("--child", choices=sorted(CASES), help=argparse.SUPPRESS)
     p.add_argument("--json", help=argparse.SUPPRESS)
+    common.add_from_json_argument(p)
     p.add_argument("--settings", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
 
-def main(argv=None) -> int:
-    args = parse(argv)
-    if args.child:
-        return child(args)
-    settings = {"prior": args.prior, "model": args.model}
-    for name in ("iters_first", "iters_second", "lora_steps"):
-        value = getattr(args, name)
-        if value is None and args.quick:
-            value = QUICK[name]
-        if value is not None:
-            settings[name] = value
-    fingerprint = common.RunSettings(prior=args.prior, model=args.model).fingerprint()
+def run_cases(args, settings: dict) -> list[dict]:
+    """Each case in a fresh process (so its peak memory is its own): the children's measurements."""
     results = []
     for case in args.cases:
         with tempfile.TemporaryDirectory() as tmp:
@@ -134,54 +126,83 @@ def main(argv=None) -> int:
         results.append(r)
         print(f"[bench_deform] {case}: {r['faces']} faces, deform {r['deform_seconds']:.0f} s, "
               f"peak {r['peak_rss_gb']:.2f} GB", flush=True)
+    return results
 
-    rows = []
-    for r in results:
-        s = r["seconds"]
-        row = {"case": r["case"], "faces": r["faces"], "M": r["iterations"]["first"], "N": r["iterations"]["second"],
-               "lora_steps": r["config"]["lora_steps"], "resolution": r["config"]["resolution"],
-               "lora_s": (r["lora"] or {}).get("seconds"),
-               "stage1_s": s.get("stage1", {}).get("total"), "stage2_s": s.get("stage2", {}).get("total"),
-               "total_s": r["deform_seconds"], "goal_s": GOALS[r["case"]], "peak_gb": r["peak_rss_gb"]}
-        stage2 = s.get("stage2", {})
-        for k in BREAKDOWN:
-            row[f"s2_{k}"] = stage2.get(k)
-        n2 = max(row["N"], 1)
-        row["s2_per_iter"] = stage2.get("total", 0.0) / n2 if row["N"] else None
-        row["time_goal"] = "met" if row["total_s"] <= row["goal_s"] else "missed"
-        row["load_1min"] = r["load_average_end"][0] if "load_average_end" in r else None
-        row["cpu_share"] = r["cpu_seconds"] / r["process_seconds"] if "cpu_seconds" in r else None
-        row["memory_goal"] = "met" if row["peak_gb"] <= MEMORY_GOAL_GB else "missed"
-        rows.append(row)
-    columns = [Column("case", "case", "{}"), Column("faces", "faces", "{}"), Column("M", "M", "{}"), Column("N", "N", "{}"),
-               Column("lora_steps", "LoRA steps", "{}"), Column("resolution", "render px", "{}"),
-               Column("lora_s", "LoRA s", "{:.1f}"), Column("stage1_s", "stage 1 s", "{:.1f}"),
-               Column("stage2_s", "stage 2 s", "{:.1f}"), Column("total_s", "deform s", "{:.1f}"),
-               Column("goal_s", "goal s", "{:.0f}"), Column("time_goal", "time goal", "{}"),
-               Column("peak_gb", "peak GB", "{:.2f}"), Column("memory_goal", "≤ 4 GB", "{}")]
-    breakdown = [Column("case", "case", "{}"), Column("load_1min", "load avg (end)", "{:.1f}"),
-                 Column("cpu_share", "CPU s / wall s", "{:.2f}"),
-                 Column("s2_per_iter", "stage 2 s / iter", "{:.3f}")] + [
-        Column(f"s2_{k}", f"{k} s", "{:.1f}") for k in BREAKDOWN]
-    machine = common.machine()
+
+def table_row(r: dict) -> dict:
+    """One line of the table from a child's measurements."""
+    s = r["seconds"]
+    row = {"case": r["case"], "faces": r["faces"], "M": r["iterations"]["first"], "N": r["iterations"]["second"],
+           "lora_steps": r["config"]["lora_steps"], "resolution": r["config"]["resolution"],
+           "lora_s": (r["lora"] or {}).get("seconds"),
+           "stage1_s": s.get("stage1", {}).get("total"), "stage2_s": s.get("stage2", {}).get("total"),
+           "total_s": r["deform_seconds"], "goal_s": GOALS[r["case"]], "peak_gb": r["peak_rss_gb"]}
+    stage2 = s.get("stage2", {})
+    for k in BREAKDOWN:
+        row[f"s2_{k}"] = stage2.get(k)
+    n2 = max(row["N"], 1)
+    row["s2_per_iter"] = stage2.get("total", 0.0) / n2 if row["N"] else None
+    row["time_goal"] = "met" if row["total_s"] <= row["goal_s"] else "missed"
+    row["load_1min"] = r["load_average_end"][0] if "load_average_end" in r else None
+    row["cpu_share"] = r["cpu_seconds"] / r["process_seconds"] if "cpu_seconds" in r else None
+    row["memory_goal"] = "met" if row["peak_gb"] <= MEMORY_GOAL_GB else "missed"
+    return row
+
+
+COLUMNS = [Column("case", "case", "{}"), Column("faces", "faces", "{}"), Column("M", "M", "{}"), Column("N", "N", "{}"),
+           Column("lora_steps", "LoRA steps", "{}"), Column("resolution", "render px", "{}"),
+           Column("lora_s", "LoRA s", "{:.1f}"), Column("stage1_s", "stage 1 s", "{:.1f}"),
+           Column("stage2_s", "stage 2 s", "{:.1f}"), Column("total_s", "deform s", "{:.1f}"),
+           Column("goal_s", "goal s", "{:.0f}"), Column("time_goal", "time goal", "{}"),
+           Column("peak_gb", "peak GB", "{:.2f}"), Column("memory_goal", "≤ 4 GB", "{}")]
+BREAKDOWN_COLUMNS = [Column("case", "case", "{}"), Column("load_1min", "load avg (end)", "{:.1f}"),
+                     Column("cpu_share", "CPU s / wall s", "{:.2f}"),
+                     Column("s2_per_iter", "stage 2 s / iter", "{:.3f}")] + [
+    Column(f"s2_{k}", f"{k} s", "{:.1f}") for k in BREAKDOWN]
+
+
+def report(data: dict, frame_every: int) -> tuple[list[tuple[str, str]], dict]:
+    """(sections of the Markdown, the JSON) of the measurements ``data`` (its "runs", settings, machine)."""
+    rows = [table_row(r) for r in data["runs"]]
+    settings, machine, results = data["settings"], data["machine"], data["runs"]
     notes = "\n".join([
-        f"- Prior: `{args.prior}` (weights {fingerprint}); settings beyond the paper's defaults: "
+        f"- Prior: `{settings['prior']}` (weights {data['weights']}); settings beyond the paper's defaults: "
         f"{ {k: v for k, v in settings.items() if k not in ('prior', 'model')} or 'none'}"
-        + (" (--quick: NOT the full default edit)" if args.quick else "") + ".",
+        + (" (--quick: NOT the full default edit)" if data["quick"] else "") + ".",
         f"- 'deform s' is the whole `deform` call (LoRA, both stages, final solve, output files with optim.gif "
-        f"frames every {args.frame_every} iterations); building the edit is not included.",
+        f"frames every {frame_every} iterations); building the edit is not included.",
         "- Peak memory: `ru_maxrss` of the process that ran the case (Python, torch, Dr.Jit and the mesh).",
         f"- Machine: {machine['processor']}, {machine['cpus']} CPUs, torch {machine['torch']}, "
         f"torch threads during the optimisation {results[0]['torch_threads'] if results else '?'}; other processes "
         "may share the CPUs (see the load average and the CPU share).",
     ])
-    sections = [("", common.markdown_table(rows, columns)), ("Stage 2 breakdown", common.markdown_table(rows, breakdown)),
-                ("Notes", notes)]
-    stem = args.out / ("bench_deform_quick" if args.quick else "bench_deform")
-    data = {"rows": rows, "runs": results, "settings": settings, "weights": fingerprint, "quick": args.quick,
-            "goals": {"seconds": GOALS, "memory_gb": MEMORY_GOAL_GB}, "machine": machine}
-    written = common.write_report(stem, "Benchmark: full APAP edits with the embedded prior", sections, data)
-    print(common.markdown_table(rows, columns))
+    sections = [("", common.markdown_table(rows, COLUMNS)),
+                ("Stage 2 breakdown", common.markdown_table(rows, BREAKDOWN_COLUMNS)), ("Notes", notes)]
+    return sections, {"rows": rows, **{k: v for k, v in data.items() if k != "rows"}}
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.child:
+        return child(args)
+    if args.from_json:
+        data, stem = common.stored_data(args.from_json, args.out)
+    else:
+        settings = {"prior": args.prior, "model": args.model}
+        for name in ("iters_first", "iters_second", "lora_steps"):
+            value = getattr(args, name)
+            if value is None and args.quick:
+                value = QUICK[name]
+            if value is not None:
+                settings[name] = value
+        fingerprint = common.RunSettings(prior=args.prior, model=args.model).fingerprint()
+        results = run_cases(args, settings)
+        data = {"runs": results, "settings": settings, "weights": fingerprint, "quick": args.quick,
+                "goals": {"seconds": GOALS, "memory_gb": MEMORY_GOAL_GB}, "machine": common.machine()}
+        stem = args.out / ("bench_deform_quick" if args.quick else "bench_deform")
+    sections, stored = report(data, args.frame_every)
+    written = common.write_report(stem, "Benchmark: full APAP edits with the embedded prior", sections, stored)
+    print(sections[0][1])
     print("[experiments] wrote " + ", ".join(str(p) for p in written))
     return 0
 

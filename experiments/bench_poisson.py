@@ -13,23 +13,40 @@ import argparse
 import json
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 from scipy.sparse.linalg import splu
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import apap_mi  # noqa: F401  (libLLVM before drjit)
+from apap_mi.deform import handle_loss
+from apap_mi.geometry import Mesh, PoissonSystem, normalize
+from apap_mi.geometry.operators import flatten_jacobians
 
-import apap_mi  # noqa: E402,F401
-from apap_mi.deform import handle_loss  # noqa: E402
-from apap_mi.geometry import PoissonSystem  # noqa: E402
-from apap_mi.geometry.operators import flatten_jacobians  # noqa: E402
-from conftest import grid_mesh, sphere_mesh  # noqa: E402
+
+# The benchmark's inputs, defined here so that the stored timings keep their meaning when test fixtures change.
+
+def ellipsoid_mesh(subdivisions: int) -> Mesh:
+    """An icosphere of ``subdivisions`` (10 * 4**s + 2 vertices) stretched to an ellipsoid 1 : 0.8 : 0.6, normalised."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdivisions)
+    return normalize(Mesh(np.asarray(m.vertices) * np.array([1.0, 0.8, 0.6]), np.asarray(m.faces), name="ellipsoid"))
+
+
+def grid_mesh(n: int, jitter: float, seed: int = 0) -> Mesh:
+    """A planar (z = 0) square of n x n quads, two triangles each, inner vertices jittered by ``jitter / n``, normalised."""
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1), indexing="xy")
+    V = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], axis=1)
+    inner = (V[:, 0] > 0) & (V[:, 0] < 1) & (V[:, 1] > 0) & (V[:, 1] < 1)
+    V[inner, :2] += rng.uniform(-jitter, jitter, (inner.sum(), 2)) / n
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    return normalize(Mesh(V, F, name="grid"))
 
 
 def median_time(fn, repeats: int) -> float:
@@ -106,8 +123,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "bench_poisson.json")
     args = ap.parse_args()
-    cases = [("ellipsoid-2.5k", sphere_mesh(4)), ("ellipsoid-10k", sphere_mesh(5)),
-             ("ellipsoid-40k", sphere_mesh(6)), ("grid2d-10k", grid_mesh(100, jitter=0.3))]
+    cases = [("ellipsoid-2.5k", ellipsoid_mesh(4)), ("ellipsoid-10k", ellipsoid_mesh(5)),
+             ("ellipsoid-40k", ellipsoid_mesh(6)), ("grid2d-10k", grid_mesh(100, jitter=0.3))]
     rows = [bench_mesh(name, m, args.repeats) for name, m in cases]
     header = f"{'mesh':16} {'V':>6} {'factor s':>9} {'solve s':>9} {'iter s':>9} {'iter/solve':>10} {'scipy iter s':>12} {'speedup':>8}"
     print(header)

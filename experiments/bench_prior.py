@@ -30,11 +30,11 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # tiny_sd: pipelines from configs, no download
+sys.path.insert(0, str(ROOT))
 
 import apap_mi  # noqa: E402,F401
 from apap_mi.prior.sd import StableDiffusionPrior  # noqa: E402
-from tiny_sd import build_pipeline, sd21_base_configs, tiny_configs  # noqa: E402
+from experiments.tiny_sd import build_pipeline, sd21_base_configs, tiny_configs  # noqa: E402
 
 CONFIGS = {"tiny": tiny_configs, "sd21": sd21_base_configs}
 

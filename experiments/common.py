@@ -14,11 +14,12 @@ the ablation grid) share their runs. The settings tag names the prior, its weigh
 the reduced iteration counts, so runs with other settings are never mixed up. Tasks run in a process
 pool (``--jobs N``), one task per worker at a time, all methods of a task in a row.
 
-Metrics (``apap_mi.metrics``): handle error (mean distance of the edit's handles to their targets,
-normalised units), distance to the intended shape build(θ') (2D: 1 - silhouette IoU; both: symmetric
-Chamfer), distance to the family (the same minimised over the family's parameters, by searches started
-from θ and from θ'), and k-NN GIQA (k = 12) against renders of family samples drawn with the reference seeds
-of ``apap_mi.prior.train_tiny`` (disjoint from the prior's training seeds and from the benchmark seeds).
+What a table reports is computed by ``apap_mi.metrics``: :func:`apap_mi.metrics.edit_metrics` per run
+(handle error, distance to the intended shape build(θ'), distance to the family by searches started
+from θ and θ') and :func:`apap_mi.metrics.giqa_of_shape` (k-NN GIQA, k = 12, of the run's saved
+renders against renders of family samples with the reference seeds of ``apap_mi.synth.benchmark``).
+The APAP-Synth edits are those of :func:`apap_mi.synth.benchmark.benchmark_edits`. This module holds
+the plumbing: the methods, the batch runner, the run folders, the tables and the figures.
 """
 
 from __future__ import annotations
@@ -45,16 +46,14 @@ if str(REPO) not in sys.path:
 import numpy as np  # noqa: E402
 
 import apap_mi  # noqa: E402,F401  (selects libLLVM before anything imports drjit)
-from apap_mi.prior.train_tiny import (  # noqa: E402
-    BENCHMARK_SEED_START, REFERENCE_SEEDS, TRAIN_SEEDS, VALIDATION_SEED_START)
+from apap_mi.presets import describe, preset  # noqa: E402
+from apap_mi.synth.benchmark import BENCHMARK_SEED_START, BenchmarkEdit  # noqa: E402
 
 RESULTS = REPO / "experiments" / "results"
 """Where the tables and figures that are kept in the repository go."""
 RUNS = REPO / "experiments" / "runs"
 """Default root of the per-edit run folders (not versioned)."""
 
-GIQA_RESOLUTION = 64
-"""Side of the canonical renders scored by k-NN GIQA (``default_features`` works at 64 px)."""
 N_REFERENCE = 200
 """Family renders per category in the GIQA reference set of a full (not --quick) run."""
 
@@ -112,12 +111,12 @@ class RunSettings:
     method reduces to L_h only; for tests of the machinery)."""
     model: str | None = None
     """Prior weights: a diffusers folder for 'sd', a ``train-prior`` folder for 'tiny' (default: shipped)."""
-    iters_first: int = 300
-    """M."""
+    iters_first: int = preset("sd", "2d").iters_first
+    """M (the same in every preset; a number here keeps the run folders' names)."""
     iters_second: int | None = None
-    """N (None: 700 in 2D, 1000 in 3D)."""
+    """N (None: the preset's, ``apap_mi.presets``)."""
     lora_steps: int | None = None
-    """LoRA steps (None: 60 in 2D, 200 in 3D)."""
+    """LoRA steps (None: the preset's)."""
     resolution: int | None = None
     """Render resolution of the optimisation (None: the prior's preset)."""
     spp: int = 4
@@ -133,10 +132,10 @@ class RunSettings:
     metric's default (100 in 2D, 40 in 3D)."""
 
     def family_fit(self):
-        """The :class:`apap_mi.metrics.FamilyFitConfig` of one of the two searches (from θ, from θ')."""
+        """The :class:`apap_mi.metrics.FamilyFitConfig` of each search of the distance to the family."""
         from apap_mi.metrics import FamilyFitConfig
 
-        return FamilyFitConfig(n_candidates=self.family_candidates, starts=1, max_evals=self.family_evals)
+        return FamilyFitConfig(n_candidates=self.family_candidates, max_evals=self.family_evals)
 
     def deform_config(self, method: Method, object_name: str | None = None):
         from apap_mi.deform import DeformConfig
@@ -183,8 +182,8 @@ def add_settings_arguments(p: argparse.ArgumentParser, quick: dict) -> None:
                    help="image prior (default: the embedded 'tiny'); 'none' only tests the machinery")
     g.add_argument("--model", help="prior weights: SD folder for --prior sd, train-prior folder for tiny")
     g.add_argument("--iters-first", type=int, help=f"M (default {d.iters_first}; --quick {quick['iters_first']})")
-    g.add_argument("--iters-second", type=int, help=f"N (default 700 in 2D / 1000 in 3D; --quick {quick['iters_second']})")
-    g.add_argument("--lora-steps", type=int, help=f"LoRA steps (default 60 / 200; --quick {quick['lora_steps']})")
+    g.add_argument("--iters-second", type=int, help=f"N (preset {describe('iters_second')}; --quick {quick['iters_second']})")
+    g.add_argument("--lora-steps", type=int, help=f"LoRA steps (preset {describe('lora_steps')}; --quick {quick['lora_steps']})")
     g.add_argument("--resolution", type=int, help="render resolution of the optimisation (default: prior preset)")
     g.add_argument("--spp", type=int, default=d.spp)
     g.add_argument("--seed", type=int, default=d.seed, help="seed of Alg. 1 (default 0)")
@@ -255,25 +254,17 @@ class Instance:
 
 
 @dataclass(frozen=True)
-class SynthTask:
-    """An APAP-Synth edit: ``make_edit(category, seed, edit_name, dim)``."""
+class SynthTask(BenchmarkEdit):
+    """An APAP-Synth edit (:class:`apap_mi.synth.benchmark.BenchmarkEdit`) with the size of its 2D mesh."""
 
-    category: str
-    seed: int
-    edit_name: str
-    dim: str
     planar_vertices: int = 3000
     """Vertices aimed at by the 2D side-view mesh (``PlanarConfig.n_vertices``)."""
 
-    @property
-    def id(self) -> str:
-        return f"{self.dim}_{self.category}_{self.seed}_{self.edit_name}"
-
     def load(self) -> Instance:
-        from apap_mi.synth import PlanarConfig, make_edit
+        from apap_mi.synth import PlanarConfig
         from apap_mi.synth.family import as_dict
 
-        e = make_edit(self.category, self.seed, self.edit_name, self.dim, PlanarConfig(n_vertices=self.planar_vertices))
+        e = self.build(PlanarConfig(n_vertices=self.planar_vertices))
         return Instance(self.id, self.dim, e.source, e.to_edit(), e.source.object_name or self.category, e.target,
                         self.category, e.params, e.params_edited, {"kind": "apap-synth", "category": self.category, "seed": self.seed,
                                                   "edit": self.edit_name, "dim": self.dim, "theta": as_dict(e.params),
@@ -349,29 +340,11 @@ class FileTask:
 
 def synth_tasks(dim: str, n: int, categories=None, first_seed: int = BENCHMARK_SEED_START,
                 planar_vertices: int = 3000) -> list[SynthTask]:
-    """``n`` APAP-Synth benchmark edits in ``dim``: categories in turn, seeds first_seed, first_seed + 1, ...
+    """The edits of :func:`apap_mi.synth.benchmark.benchmark_edits`, their 2D meshes of ``planar_vertices``."""
+    from apap_mi.synth.benchmark import benchmark_edits
 
-    Round k takes seed ``first_seed + k`` of each category and its (k mod #edits)-th edit that shows in
-    ``dim``, so a longer list extends a shorter one and every category and edit type comes up.
-    """
-    from apap_mi.synth import CATEGORIES, edit_names, family
-
-    if first_seed < BENCHMARK_SEED_START:
-        raise ValueError(f"benchmark seeds start at {BENCHMARK_SEED_START} (below are the prior's training and "
-                         f"reference seeds); got {first_seed}")
-    categories = list(categories or CATEGORIES)
-    out: list[SynthTask] = []
-    k = 0
-    while len(out) < n:
-        for c in categories:
-            fam = family(c)
-            names = edit_names(fam, fam.sample(first_seed + k), dim)
-            if names and len(out) < n:
-                out.append(SynthTask(c, first_seed + k, names[k % len(names)], dim, planar_vertices))
-        k += 1
-        if k > 1000 and not out:
-            raise ValueError(f"no edit of {categories} shows in {dim}")
-    return out
+    return [SynthTask(e.category, e.seed, e.edit_name, e.dim, planar_vertices)
+            for e in benchmark_edits(dim, n, categories, first_seed)]
 
 
 def bench_tasks(root, lora_root=None, limit: int | None = None) -> list[BenchTask]:
@@ -451,81 +424,26 @@ def load_instance(folder: Path) -> Instance:
 # Metrics of one result
 
 
-def unit_box(V: np.ndarray, planar: bool) -> np.ndarray:
-    """Vertices (V, 3) centred and scaled into their own unit square (xy, planar) or unit cube."""
-    V = np.asarray(V, dtype=np.float64)
-    dims = slice(0, 2) if planar else slice(0, 3)
-    lo, hi = V[:, dims].min(axis=0), V[:, dims].max(axis=0)
-    out = V.copy()
-    out[:, dims] = (V[:, dims] - 0.5 * (lo + hi)) / max(float(np.max(hi - lo)), 1e-12)
-    if planar:
-        out[:, 2] = 0.0
-    return out
+def family_starts(inst: Instance) -> list:
+    """Where the searches of the distance to the family start: θ and θ', where known."""
+    return [p for p in (inst.params, inst.params_edited) if p is not None]
 
 
-def giqa_renders(mesh, planar: bool, resolution: int = GIQA_RESOLUTION) -> np.ndarray:
-    """(views, R, R, 3) images scored by k-NN GIQA: the shape in its own unit box, canonical views.
+def evaluate(inst: Instance, V: np.ndarray, fit) -> dict:
+    """:func:`apap_mi.metrics.edit_metrics` of the result ``V`` (V, 3) of ``inst`` (normalised units)."""
+    from apap_mi.metrics import edit_metrics
 
-    2D: the unlit side view; 3D: four shaded views (yaw 0/90/180/270, 20 degrees above), as
-    :func:`apap_mi.metrics.canonical_renders`. Rescaling to the unit box makes the score about the
-    shape, not its size (a taller table is still a table), as the reference renders are of normalised
-    family samples.
-    """
-    from apap_mi.metrics import canonical_renders
-
-    boxed = mesh.with_vertices(unit_box(mesh.V, planar))
-    if planar and mesh.colors is None and mesh.has_texture:
-        # A textured 2D mesh without vertex colours (an APAP-Bench 2D picture): the rasteriser would show a
-        # plain silhouette, so render its texture, unlit, from a camera that frames the same 1.2-wide square.
-        import torch
-
-        from apap_mi.render import Renderer
-
-        R = Renderer(boxed, views=[(0.0, 0.0, 1.2)], resolution=resolution, spp=4, look="unlit")
-        with torch.no_grad():
-            rgb, _ = R(torch.as_tensor(boxed.V, dtype=torch.float32), view=0, seed=0, background=(1.0, 1.0, 1.0),
-                       need_mask=False)
-        return rgb.numpy()[None]
-    return canonical_renders(boxed, resolution)
+    return edit_metrics(inst.source, V, inst.edit, inst.target, inst.category, family_starts(inst), fit)
 
 
-def evaluate(inst: Instance, V: np.ndarray, fit=None) -> dict:
-    """Plausibility metrics of the result ``V`` (V, 3) of ``inst`` (normalised units).
+def save_giqa_renders(folder: Path, mesh, planar: bool) -> None:
+    """``folder/giqa.npy``: the 8-bit renders that k-NN GIQA scores (:func:`apap_mi.metrics.giqa_renders`)."""
+    from apap_mi.metrics import giqa_renders, to_8bit
+    from apap_mi.outputs import atomic_write_bytes
 
-    ``fit``: the FamilyFitConfig of each search for the distance to the family (default: metrics' default).
-    """
-    from apap_mi import metrics
-
-    mesh = inst.source.with_vertices(V)
-    out = {"handle_error": metrics.handle_error(V, inst.edit.handle_ids, inst.edit.handle_targets)}
-    if inst.target is not None:
-        out["chamfer_to_intended"] = metrics.chamfer(V, inst.source.F, inst.target.V, inst.target.F, n=10000)
-        if inst.dim == "2d":
-            out["iou_distance_to_intended"] = metrics.silhouette_iou_distance(mesh, inst.target)
-    if inst.category is not None:
-        out.update(family_fit_of(mesh, inst, fit))
-    return out
-
-
-def family_fit_of(mesh, inst: Instance, fit=None) -> dict:
-    """Distance to the family: the best of two bounded searches, started from θ and from θ'.
-
-    The distance is a minimum over the family, so every search gives an upper bound; one started from
-    θ alone often misses the intended member θ' in 2D, where 1 - IoU of thin parts is a rugged
-    objective (a taller table's top no longer overlaps the source's).
-    """
-    from apap_mi import metrics
-
-    fit = fit if fit is not None else metrics.FamilyFitConfig(starts=1)
-    starts = [p for p in (inst.params, inst.params_edited) if p is not None] or [None]
-    fits = [metrics.family_distance(mesh, inst.category, init=p, config=fit) for p in starts]
-    best = min(fits, key=lambda f: f.distance)
-    return {"family_distance": best.distance, "family_fit_seconds": sum(f.seconds for f in fits)}
-
-
-def shape_distance(row: dict, dim: str) -> float | None:
-    """The issue's 'distance to the intended shape': 1 - IoU in 2D, Chamfer in 3D."""
-    return row.get("iou_distance_to_intended" if dim == "2d" else "chamfer_to_intended")
+    buf = io.BytesIO()
+    np.save(buf, to_8bit(giqa_renders(mesh, planar)))
+    atomic_write_bytes(folder / "giqa.npy", buf.getvalue())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -540,54 +458,57 @@ def is_done(root: Path, task_id: str, method: str) -> bool:
     return (method_dir(root, task_id, method) / "metrics.json").is_file()
 
 
+def _run_arap(inst: Instance, out: Path) -> tuple[np.ndarray, dict]:
+    """libigl ARAP (the paper's baseline) into ``out`` (deformed.obj, summary.png, report.json): (V, timing)."""
+    from apap_mi.baselines import run_arap_to_folder
+
+    result, report = run_arap_to_folder(inst.source, inst.edit, out, resolution=256)
+    return result.V, {"seconds": {"total": report["seconds"]}}
+
+
+def _run_deform(inst: Instance, method: Method, settings: RunSettings, out: Path,
+                progress: bool) -> tuple[np.ndarray, dict]:
+    """Alg. 1 into ``out`` (resuming a checkpoint, sharing the edit's LoRA): its vertices and timings."""
+    import shutil
+
+    from apap_mi.deform import DeformError, deform
+
+    config = settings.deform_config(method, inst.object_name)
+    lora_cache = out.parent / "lora_cache"
+    if config.lora and lora_cache.is_dir() and not (out / "lora").is_dir():
+        # The LoRA depends only on the source's renders and the settings: train it once per edit.
+        shutil.copytree(lora_cache, out / "lora")
+    resume = (out / "state.pt").is_file() and not (out / "report.json").is_file()
+    try:
+        result = deform(inst.source, inst.edit, config, out_dir=out, resume=resume, progress=progress)
+    except DeformError:
+        if not resume:
+            raise
+        result = deform(inst.source, inst.edit, config, out_dir=out, resume=False, progress=progress)
+    if config.lora and (out / "lora").is_dir() and not lora_cache.is_dir():
+        shutil.copytree(out / "lora", lora_cache)
+    report = json.loads((out / "report.json").read_text())
+    info = {"seconds": {"total": sum(s["total"] for s in result.seconds.values()), **result.seconds},
+            "final_L_h": result.history["L_h"][-1] if result.history["L_h"] else None,
+            "lora": (report.get("lora") or {}).get("status")}
+    return result.mesh.V, info
+
+
 def _run_method(inst: Instance, method: Method, settings: RunSettings, out: Path, progress: bool) -> dict:
     """Run one method on one instance into ``out``; returns its metrics (and writes metrics.json last)."""
     from apap_mi.outputs import atomic_write_bytes, atomic_write_json
 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    info: dict = {"method": method.key, "label": method.label}
     if method.arap:
-        from apap_mi.baselines import arap, run_arap_to_folder
-
-        report = run_arap_to_folder(inst.source, inst.edit, out, resolution=256)
-        edit_used = inst.edit.with_regions(inst.source.V, handles=inst.source.is_planar, anchors=True)
-        V = arap(inst.source, edit_used).V  # the same call as run_arap_to_folder (it keeps no vertices)
-        info["seconds"] = {"total": report["seconds"]}
+        V, info = _run_arap(inst, out)
     else:
-        from apap_mi.deform import DeformError, deform
-
-        config = settings.deform_config(method, inst.object_name)
-        lora_cache = out.parent / "lora_cache"
-        if config.lora and lora_cache.is_dir() and not (out / "lora").is_dir():
-            # The LoRA depends only on the source's renders and the settings: train it once per edit.
-            import shutil
-
-            shutil.copytree(lora_cache, out / "lora")
-        resume = (out / "state.pt").is_file() and not (out / "report.json").is_file()
-        try:
-            result = deform(inst.source, inst.edit, config, out_dir=out, resume=resume, progress=progress)
-        except DeformError:
-            if not resume:
-                raise
-            result = deform(inst.source, inst.edit, config, out_dir=out, resume=False, progress=progress)
-        if config.lora and (out / "lora").is_dir() and not lora_cache.is_dir():
-            import shutil
-
-            shutil.copytree(out / "lora", lora_cache)
-        V = result.mesh.V
-        info["seconds"] = {"total": sum(s["total"] for s in result.seconds.values()), **result.seconds}
-        info["final_L_h"] = result.history["L_h"][-1] if result.history["L_h"] else None
-        report = json.loads((out / "report.json").read_text())
-        info["lora"] = (report.get("lora") or {}).get("status")
-    info["wall_seconds"] = time.perf_counter() - t0
+        V, info = _run_deform(inst, method, settings, out, progress)
+    info = {"method": method.key, "label": method.label, **info, "wall_seconds": time.perf_counter() - t0}
     buf = io.BytesIO()
     np.savez_compressed(buf, V=V)
     atomic_write_bytes(out / "result.npz", buf.getvalue())
-    images = giqa_renders(inst.source.with_vertices(V), inst.dim == "2d")
-    buf = io.BytesIO()
-    np.save(buf, (np.clip(images, 0, 1) * 255 + 0.5).astype(np.uint8))
-    atomic_write_bytes(out / "giqa.npy", buf.getvalue())
+    save_giqa_renders(out, inst.source.with_vertices(V), inst.dim == "2d")
     metrics = {**info, **evaluate(inst, V, settings.family_fit())}
     atomic_write_json(out / "metrics.json", metrics)
     (out / "state.pt").unlink(missing_ok=True)  # a finished run needs no checkpoint (3 MB for 10k faces)
@@ -596,28 +517,24 @@ def _run_method(inst: Instance, method: Method, settings: RunSettings, out: Path
 
 def _reference_rows(inst: Instance, folder: Path, settings: RunSettings) -> None:
     """Metrics of the source itself and of the intended shape: what 'no edit' and 'the answer' score."""
-    from apap_mi.outputs import atomic_write_bytes, atomic_write_json
+    from apap_mi.metrics import edit_metrics
+    from apap_mi.outputs import atomic_write_json
 
-    entries = [("source", inst.source, inst.source.V)]
+    entries = [("source", inst.source)]
     if inst.target is not None:
-        entries.append(("intended", inst.target, inst.target.V))
-    for key, mesh, V in entries:
+        entries.append(("intended", inst.target))
+    for key, mesh in entries:
         out = folder / key
         if (out / "metrics.json").is_file():
             continue
         out.mkdir(parents=True, exist_ok=True)
-        images = giqa_renders(mesh, inst.dim == "2d")
-        buf = io.BytesIO()
-        np.save(buf, (np.clip(images, 0, 1) * 255 + 0.5).astype(np.uint8))
-        atomic_write_bytes(out / "giqa.npy", buf.getvalue())
-        from apap_mi import metrics
-
+        save_giqa_renders(out, mesh, inst.dim == "2d")
         m = {"method": key, "label": "Source (no edit)" if key == "source" else "Intended build(θ')"}
         if key == "source":
-            m.update(evaluate(inst, V, settings.family_fit()))
-        else:  # another mesh: no handle error; the distance to the family of the answer itself
-            if inst.category is not None:
-                m.update(family_fit_of(mesh, inst, settings.family_fit()))
+            m.update(evaluate(inst, inst.source.V, settings.family_fit()))
+        else:  # the answer itself: no handle error, at distance 0 from itself; its distance to the family
+            m.update(edit_metrics(mesh, mesh.V, category=inst.category, family_starts=family_starts(inst),
+                                  fit=settings.family_fit()))
             m["chamfer_to_intended"] = 0.0
             if inst.dim == "2d":
                 m["iou_distance_to_intended"] = 0.0
@@ -734,71 +651,19 @@ def load_rows(root: Path, tasks: list, keys: list[str]) -> list[dict]:
     return rows
 
 
-def family_reference_images(category: str, dim: str, n: int, resolution: int = GIQA_RESOLUTION) -> np.ndarray:
-    """(n, views, R, R, 3) renders of family samples with the reference seeds (exact builds, own unit box)."""
-    from apap_mi.synth import family
-    from apap_mi.synth.primitives import BuildError
-
-    if n > len(REFERENCE_SEEDS):
-        raise ValueError(f"at most {len(REFERENCE_SEEDS)} reference seeds, asked for {n}")
-    fam = family(category)
-    out = []
-    for seed in REFERENCE_SEEDS:
-        if len(out) == n:
-            break
-        assert seed not in TRAIN_SEEDS and seed < BENCHMARK_SEED_START
-        try:
-            mesh = fam.build(fam.sample(seed), remesh=False)
-        except BuildError:
-            continue
-        if dim == "2d":  # the side view as the 2D rig sees it, z flattened after the z-buffer is resolved
-            images = giqa_side_view(mesh, resolution)
-        else:
-            images = giqa_renders(mesh, planar=False, resolution=resolution)
-        out.append(images)
-    return np.stack(out)
-
-
-def giqa_side_view(mesh, resolution: int = GIQA_RESOLUTION) -> np.ndarray:
-    """(1, R, R, 3) unlit side view of a 3D mesh, scaled as a 2D mesh made from it (own unit square)."""
-    from apap_mi.synth.raster import render
-
-    V = np.asarray(mesh.V, dtype=np.float64).copy()
-    lo, hi = V[:, :2].min(axis=0), V[:, :2].max(axis=0)
-    V[:, :2] = (V[:, :2] - 0.5 * (lo + hi)) / float(np.max(hi - lo))
-    return render(mesh.with_vertices(V), resolution, shade=False)[None]
-
-
 def reference_features(category: str, dim: str, n: int, extractor, extractor_name: str, cache: Path) -> np.ndarray:
-    """(views, n, D) features of :func:`family_reference_images`, cached in ``cache``."""
+    """:func:`apap_mi.metrics.family_reference_features`, cached in ``cache`` (one file per extractor and size)."""
+    from apap_mi.metrics import GIQA_RESOLUTION, family_reference_features
+
     path = cache / f"reference_{extractor_name}_{dim}_{category}_{n}_{GIQA_RESOLUTION}.npy"
     if path.is_file():
         return np.load(path)
-    images = family_reference_images(category, dim, n)
-    views = images.shape[1]
-    feats = np.stack([extractor(images[:, v]) for v in range(views)])
+    feats = family_reference_features(category, dim, n, extractor)
     cache.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npy")
     np.save(tmp, feats)
     tmp.replace(path)
     return feats
-
-
-def image_folder_features(folder: Path, extractor, resolution: int = GIQA_RESOLUTION) -> np.ndarray:
-    """(1, n, D) features of every image in ``folder`` (a user's GIQA reference set), resized to R."""
-    from PIL import Image
-
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".webp"))
-    if not files:
-        raise SystemExit(f"error: no images in the reference folder {folder}")
-    images = []
-    for f in files:
-        im = Image.open(f)
-        if im.mode in ("RGBA", "LA"):  # composite transparent references over white, as our renders
-            bg = Image.new("RGBA", im.size, (255, 255, 255, 255))
-            im = Image.alpha_composite(bg, im.convert("RGBA"))
-        images.append(np.asarray(im.convert("RGB").resize((resolution, resolution), Image.BILINEAR), np.float32) / 255)
-    return extractor(np.stack(images))[None]
 
 
 def feature_extractor(path: str | None):
@@ -813,13 +678,13 @@ def feature_extractor(path: str | None):
 
 def add_giqa(rows: list[dict], root: Path, n_reference: int, extractor, extractor_name: str,
              reference_dir: Path | None = None) -> dict:
-    """Fill row['giqa'] (mean over views of the k-NN GIQA score, k = 12) for every finished row.
+    """Fill row['giqa'] (:func:`apap_mi.metrics.giqa_of_shape` of the run's giqa.npy) for every finished row.
 
     The reference of a row is its category's family renders (reference seeds), or, with
     ``reference_dir``, the images in ``reference_dir/<object_name>/`` (else ``reference_dir`` itself).
     Returns a description of the references used.
     """
-    from apap_mi.metrics import GIQA_K, knn_giqa
+    from apap_mi.metrics import folder_reference_features, giqa_of_shape
 
     refs: dict[tuple, np.ndarray] = {}
     used = {}
@@ -831,7 +696,10 @@ def add_giqa(rows: list[dict], root: Path, n_reference: int, extractor, extracto
             folder = sub if sub.is_dir() else reference_dir
             key = ("folder", str(folder))
             if key not in refs:
-                refs[key] = image_folder_features(folder, extractor)
+                try:
+                    refs[key] = folder_reference_features(folder, extractor)
+                except ValueError as exc:
+                    raise SystemExit(f"error: {exc}") from None
                 used[str(folder)] = int(refs[key].shape[1])
         elif row.get("category"):
             key = ("family", row["category"], row["dim"])
@@ -841,13 +709,8 @@ def add_giqa(rows: list[dict], root: Path, n_reference: int, extractor, extracto
                 used[f"{row['category']} {row['dim']}"] = int(refs[key].shape[1])
         else:
             continue
-        ref = refs[key]
-        images = np.load(root / row["task"] / row["key"] / "giqa.npy").astype(np.float32) / 255.0
-        if len(ref) == 1 and len(images) > 1:
-            images = images[:1]  # a folder of single pictures: score the first (front) view
-        scores = [float(knn_giqa(extractor(images[v:v + 1]), ref[v], k=GIQA_K)[0]) for v in range(len(images))]
-        row["giqa"] = float(np.mean(scores))
-        row["giqa_views"] = scores
+        images = np.load(root / row["task"] / row["key"] / "giqa.npy")
+        row["giqa"], row["giqa_views"] = giqa_of_shape(images, refs[key], extractor)
     return used
 
 
@@ -958,6 +821,32 @@ def output_stem(out: Path, name: str, quick: bool) -> Path:
     return out / (name + ("_quick" if quick else ""))
 
 
+def add_from_json_argument(p: argparse.ArgumentParser) -> None:
+    """``--from-json``: rewrite a stored table from its JSON instead of running (see :func:`stored_data`)."""
+    p.add_argument("--from-json", type=Path, metavar="JSON",
+                   help="rewrite the tables of a results JSON that this script wrote (from its stored rows) into "
+                   "--out, running nothing; give the flags of the command that wrote it (--methods, --split, ...); "
+                   "figures are not redrawn, those beside the JSON are linked")
+
+
+def stored_data(path: Path, out: Path) -> tuple[dict, Path]:
+    """(data, stem) of ``--from-json PATH``: the stored results, and ``out/<PATH's stem>`` to write them to."""
+    if not path.is_file():
+        raise SystemExit(f"error: no results JSON at {path}")
+    return json.loads(path.read_text()), out / path.stem
+
+
+def stored_figure(path: Path) -> Path | None:
+    """The figure ``path`` beside a stored JSON, if it is there (a table links it by name)."""
+    return path if path.is_file() else None
+
+
+def finished_pairs(rows: list[dict], ours: str = "ours", baseline: str = "arap") -> int:
+    """Edits on which both ``ours`` and ``baseline`` finished (the user-study folders of a batch)."""
+    done = lambda key: {r["task"] for r in rows if r["key"] == key and r.get("status") == "ok"}  # noqa: E731
+    return len(done(ours) & done(baseline))
+
+
 def machine() -> dict:
     import torch
 
@@ -965,11 +854,12 @@ def machine() -> dict:
             "python": platform.python_version(), "torch": torch.__version__, "platform": platform.platform()}
 
 
-def settings_text(settings: RunSettings, quick: bool) -> str:
-    d = settings.describe()
+def settings_text(described: dict, quick: bool) -> str:
+    """The settings line of a table's notes, from :meth:`RunSettings.describe` (as stored in its JSON)."""
+    d = described
     fmt = lambda v, default: default if v is None else str(v)  # noqa: E731
     return (f"prior `{d['prior']}` (weights {d['weights']}), M = {d['iters_first']}, "
-            f"N = {fmt(d['iters_second'], '700 (2D) / 1000 (3D)')}, LoRA steps = {fmt(d['lora_steps'], '60 (2D) / 200 (3D)')}, "
+            f"N = {fmt(d['iters_second'], describe('iters_second', d['prior']))}, LoRA steps = {fmt(d['lora_steps'], describe('lora_steps', d['prior']))}, "
             f"render resolution = {fmt(d['resolution'], 'prior preset')}, spp = {d['spp']}, seed = {d['seed']}; "
             f"distance to the family: two searches (from θ and θ'), each {d['family_candidates']} samples + "
             f"{fmt(d['family_evals'], '100 (2D) / 40 (3D)')} Nelder-Mead evaluations"

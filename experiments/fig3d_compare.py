@@ -8,6 +8,7 @@ Markers as the paper's: handle red, anchor green, the edit as a grey arrow (draw
     python experiments/fig3d_compare.py                       # 4 APAP-Synth 3D edits, embedded prior
     python experiments/fig3d_compare.py --quick               # 1 edit, reduced iterations and renders
     python experiments/fig3d_compare.py --mesh M.obj --edit E.json [--mesh M2.obj --edit E2.json ...]
+    python experiments/fig3d_compare.py --from-json experiments/results/fig3d_compare.json   # the table again
 
 Runs are shared with ``synth_plausibility.py`` when the settings match. Writes ``fig3d_compare.png``
 and ``fig3d_compare.{md,json}`` (handle error, Chamfer to the intended shape and distance to the family
@@ -130,11 +131,17 @@ def parse(argv):
     p.add_argument("--zoom", type=float, default=1.8, help="zoom factor of the third picture (default 1.8)")
     p.add_argument("--out", type=Path, default=common.RESULTS, help="where the figure and table go")
     common.add_settings_arguments(p, QUICK)
+    common.add_from_json_argument(p)
     return p.parse_args(argv)
 
 
-def main(argv=None) -> int:
-    args = parse(argv)
+COLUMNS = [Column("task", "edit", "{}"), Column("label", "method", "{}"), Column("handle_error", "handle err. ↓"),
+           Column("chamfer_to_intended", "Chamfer to intended ↓"), Column("family_distance", "dist. to family ↓"),
+           Column("wall_seconds", "s", "{:.0f}")]
+
+
+def run(args) -> tuple[dict, Path, Path | None]:
+    """Run (or resume) the batch, path trace the figure, write the user-study folders: (data, stem, figure)."""
     settings = common.settings_from_args(args, QUICK)
     pick = lambda name: getattr(args, name) if getattr(args, name) is not None else (QUICK if args.quick else FULL)[name]  # noqa: E731
     if args.mesh or args.edit:
@@ -161,27 +168,40 @@ def main(argv=None) -> int:
         names = ["Source", "ARAP", "Ours"]
         cols = [f"{v}: {n}" for v in ("View 1", "View 2", "View 2 (zoom)") for n in names]
         figure = common.save_png(stem.with_suffix(".png"), common.label_grid(cells, cols, labels))
-    n_study = common.write_study_items(root, tasks, root / "study_3d")
-
-    keys = ["source", *METHOD_KEYS]
-    rows = common.load_rows(root, tasks, keys)
-    per_edit = [r for r in rows if r.get("status") == "ok"]
-    columns = [Column("task", "edit", "{}"), Column("label", "method", "{}"), Column("handle_error", "handle err. ↓"),
-               Column("chamfer_to_intended", "Chamfer to intended ↓"), Column("family_distance", "dist. to family ↓"),
-               Column("wall_seconds", "s", "{:.0f}")]
-    notes = "\n".join([
-        f"- Settings: {common.settings_text(settings, args.quick)}.",
-        f"- Pictures: `scenes/pbr_compare.xml`, {size} px, {spp} spp path tracing; View 2 = View 1 turned by "
-        f"{args.yaw2:g}° about +y; zoom = View 2 moved {args.zoom:g}× closer to the midpoint of handle and target.",
-        f"- User-study folders (3D, ARAP vs Ours): `{root / 'study_3d'}` ({n_study} edits).",
-    ])
-    sections = [("", f"![3D comparison]({figure.name})" if figure else "no finished edit to show"),
-                ("Edits shown", common.markdown_table(per_edit, columns)), ("Notes", notes)]
+    common.write_study_items(root, tasks, root / "study_3d")
+    rows = common.load_rows(root, tasks, ["source", *METHOD_KEYS])
     data = {"rows": rows, "settings": settings.describe(), "quick": args.quick, "size": size, "render_spp": spp,
             "yaw2": args.yaw2, "zoom": args.zoom, "machine": common.machine(), "runs": str(root), "statuses": statuses}
+    return data, stem, figure
+
+
+def report(data: dict, figure: Path | None) -> tuple[list[tuple[str, str]], list[dict]]:
+    """(sections of the Markdown, the rows of the table) of a batch's results ``data``."""
+    rows = data["rows"]
+    per_edit = [r for r in rows if r.get("status") == "ok"]
+    notes = "\n".join([
+        f"- Settings: {common.settings_text(data['settings'], data['quick'])}.",
+        f"- Pictures: `scenes/pbr_compare.xml`, {data['size']} px, {data['render_spp']} spp path tracing; View 2 = View 1 "
+        f"turned by {data['yaw2']:g}° about +y; zoom = View 2 moved {data['zoom']:g}× closer to the midpoint of handle "
+        "and target.",
+        f"- User-study folders (3D, ARAP vs Ours): `{Path(data['runs']) / 'study_3d'}` ({common.finished_pairs(rows)} edits).",
+    ])
+    sections = [("", f"![3D comparison]({figure.name})" if figure else "no finished edit to show"),
+                ("Edits shown", common.markdown_table(per_edit, COLUMNS)), ("Notes", notes)]
+    return sections, per_edit
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.from_json:
+        data, stem = common.stored_data(args.from_json, args.out)
+        figure = common.stored_figure(args.from_json.with_suffix(".png"))
+    else:
+        data, stem, figure = run(args)
+    sections, per_edit = report(data, figure)
     written = common.write_report(stem, "Fig. 3: 3D shape deformation, ARAP vs Ours", sections, data)
-    print(common.markdown_table(per_edit, columns))
-    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure else [])))
+    print(common.markdown_table(per_edit, COLUMNS))
+    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure and not args.from_json else [])))
     return 0
 
 

@@ -33,8 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import apap_mi  # noqa: E402,F401
 from apap_mi.prior.tiny import CONFIG_FILE, TinyPrior, build_unet, ddim_sample, default_weights_dir  # noqa: E402
+from apap_mi.synth.benchmark import REFERENCE_SEEDS  # noqa: E402
 from apap_mi.prior.train_tiny import (  # noqa: E402
-    REFERENCE_SEEDS,
     RenderSet,
     composite_batch,
     evaluate_loss,

@@ -8,6 +8,7 @@ the family), and two reference rows: the unedited source and the intended shape 
     python experiments/table1_giqa.py                      # APAP-Synth 2D, embedded prior (18 edits)
     python experiments/table1_giqa.py --quick              # 2 edits, reduced iterations: a few minutes
     python experiments/table1_giqa.py --bench data/apap_2d --prior sd --model PATH --reference REF_DIR
+    python experiments/table1_giqa.py --from-json experiments/results/table1_giqa.json   # the table from its rows
 
 APAP-Synth edits use the benchmark seeds (20000 + k, categories in turn). k-NN GIQA scores the result's
 canonical render (own unit square, white background) against renders of family samples drawn with the
@@ -26,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from apap_mi.synth.benchmark import BENCHMARK_SEED_START  # noqa: E402
 from experiments import common  # noqa: E402
 from experiments.common import Column  # noqa: E402
 
@@ -48,6 +50,7 @@ def parse(argv):
     common.add_synth_arguments(p)
     p.add_argument("--figure-edits", type=int, default=8, help="edits shown in the figure (default 8)")
     common.add_settings_arguments(p, QUICK)
+    common.add_from_json_argument(p)
     return p.parse_args(argv)
 
 
@@ -58,71 +61,90 @@ def tasks_from_args(args) -> list:
     return common.synth_tasks("2d", n, args.categories, planar_vertices=args.planar_vertices)
 
 
-def main(argv=None) -> int:
-    args = parse(argv)
+COLUMNS = [Column("label", "Method", "{}"), Column("n", "edits", "{}"), Column("giqa", "k-NN GIQA ↑ (ours)", "{:.3f}"),
+           Column("paper_giqa", "paper (×10⁻²)", "{:.3f}"), Column("handle_error", "handle err. ↓"),
+           Column("iou_distance_to_intended", "1−IoU to intended ↓"),
+           Column("chamfer_to_intended", "Chamfer to intended ↓"),
+           Column("family_distance", "dist. to family ↓"), Column("wall_seconds", "s / edit", "{:.0f}")]
+WIN_COLUMNS = [Column("label", "comparison", "{}"), Column("metric", "metric", "{}"),
+               Column("better", "Ours better", "{}"), Column("tie", "tie", "{}"), Column("worse", "Ours worse", "{}"),
+               Column("n", "edits", "{}")]
+METRIC_KEYS = ["giqa", "handle_error", "iou_distance_to_intended", "chamfer_to_intended", "family_distance",
+               "wall_seconds"]
+
+
+def run(args) -> tuple[dict, Path, Path | None]:
+    """Run (or resume) the batch, score GIQA, draw the figure and the user-study folders: (data, stem, figure)."""
     settings = common.settings_from_args(args, QUICK)
     tasks = tasks_from_args(args)
     root = args.runs / settings.tag()
     statuses = common.run_batch(tasks, METHOD_KEYS, settings, root, jobs=args.jobs, progress=args.progress)
-    keys = ["source", *METHOD_KEYS, "intended"]
-    rows = common.load_rows(root, tasks, keys)
+    rows = common.load_rows(root, tasks, ["source", *METHOD_KEYS, "intended"])
     extractor, ext_name = common.feature_extractor(args.features)
     refs = common.add_giqa(rows, root, common.reference_count(args, QUICK), extractor, ext_name, args.reference)
-    metric_keys = ["giqa", "handle_error", "iou_distance_to_intended", "chamfer_to_intended", "family_distance",
-                   "wall_seconds"]
-    summary = common.summarise(rows, keys, metric_keys)
+    stem = common.output_stem(args.out, "table1_giqa", args.quick)
+    figure = None
+    if args.figure_edits > 0:
+        figure = common.comparison_figure(root, tasks[: args.figure_edits], METHOD_KEYS, stem.with_suffix(".png"))
+    common.write_study_items(root, tasks, root / "study_2d")
+    inputs = (f"APAP-Bench folder `{args.bench}`" if args.bench else
+              f"{len(tasks)} APAP-Synth 2D edits (benchmark seeds from {BENCHMARK_SEED_START})")
+    data = {"rows": rows, "settings": settings.describe(), "quick": args.quick, "inputs": inputs, "references": refs,
+            "features": ext_name, "machine": common.machine(), "paper": PAPER_GIQA, "runs": str(root),
+            "statuses": statuses}
+    return data, stem, figure
+
+
+def report(data: dict, figure: Path | None) -> tuple[list[tuple[str, str]], dict, list[dict]]:
+    """(sections of the Markdown, the JSON, the summary rows) of a batch's results ``data``."""
+    rows = data["rows"]
+    summary = common.summarise(rows, ["source", *METHOD_KEYS, "intended"], METRIC_KEYS)
     for s in summary:
         s["paper_giqa"] = PAPER_GIQA.get(s["key"])
     summary.insert(1, {"key": "dragdiffusion", "label": "DragDiffusion", "n": 0, "paper_giqa": PAPER_GIQA["dragdiffusion"],
                        "giqa": "not run (needs its own model)"})
-    columns = [Column("label", "Method", "{}"), Column("n", "edits", "{}"), Column("giqa", "k-NN GIQA ↑ (ours)", "{:.3f}"),
-               Column("paper_giqa", "paper (×10⁻²)", "{:.3f}"), Column("handle_error", "handle err. ↓"),
-               Column("iou_distance_to_intended", "1−IoU to intended ↓"),
-               Column("chamfer_to_intended", "Chamfer to intended ↓"),
-               Column("family_distance", "dist. to family ↓"), Column("wall_seconds", "s / edit", "{:.0f}")]
     win_rows = []
     for other in ["arap", "lh_only", "arap_init", "poisson_init"]:
         for m, higher in (("giqa", True), ("iou_distance_to_intended", False), ("family_distance", False)):
             w = common.wins(rows, "ours", other, m, higher)
             win_rows.append({"label": f"Ours vs {common.METHODS[other].label}", "metric": m, **w})
-    win_cols = [Column("label", "comparison", "{}"), Column("metric", "metric", "{}"), Column("better", "Ours better", "{}"),
-                Column("tie", "tie", "{}"), Column("worse", "Ours worse", "{}"), Column("n", "edits", "{}")]
-
-    figure = None
-    stem = common.output_stem(args.out, "table1_giqa", args.quick)
-    if args.figure_edits > 0:
-        figure = common.comparison_figure(root, tasks[: args.figure_edits], METHOD_KEYS, stem.with_suffix(".png"))
-    study = root / "study_2d"
-    n_study = common.write_study_items(root, tasks, study)
-    inputs = (f"APAP-Bench folder `{args.bench}`" if args.bench else
-              f"{len(tasks)} APAP-Synth 2D edits (benchmark seeds from {common.BENCHMARK_SEED_START})")
+    machine = data["machine"]
     notes = "\n".join([
-        f"- Inputs: {inputs}.",
-        f"- Settings: {common.settings_text(settings, args.quick)}.",
-        f"- k-NN GIQA: k = 12, features `{ext_name}`; references: "
-        + ", ".join(f"{k} ({v} images)" for k, v in refs.items()) + ". Mean over edits ± standard error.",
+        f"- Inputs: {data['inputs']}.",
+        f"- Settings: {common.settings_text(data['settings'], data['quick'])}.",
+        f"- k-NN GIQA: k = 12, features `{data['features']}`; references: "
+        + ", ".join(f"{k} ({v} images)" for k, v in data["references"].items()) + ". Mean over edits ± standard error.",
         "- The paper's column is APAP-Bench 2D with Stable Diffusion 2.1 and InceptionV3 features; our scores use "
         "other features and references, so only the order of rows can be compared, not the values.",
         "- Handle error in normalised units; 1−IoU and Chamfer against build(θ') in the source's frame; distance to "
         "the family: 1−IoU to the closest family member (both in their own unit square).",
-        f"- Machine: {common.machine()['processor']}, {common.machine()['cpus']} CPUs, torch {common.machine()['torch']}.",
-        f"- User-study folders (ARAP vs Ours) for `experiments/user_study.py`: `{study}` ({n_study} edits).",
+        f"- Machine: {machine['processor']}, {machine['cpus']} CPUs, torch {machine['torch']}.",
+        f"- User-study folders (ARAP vs Ours) for `experiments/user_study.py`: `{Path(data['runs']) / 'study_2d'}` "
+        f"({common.finished_pairs(rows)} edits).",
     ])
     failures = common.failure_lines(rows)
-    sections = [("", common.markdown_table(summary, columns)), ("Notes", notes),
-                ("Ours against each row, per edit", common.markdown_table(win_rows, win_cols))]
+    sections = [("", common.markdown_table(summary, COLUMNS)), ("Notes", notes),
+                ("Ours against each row, per edit", common.markdown_table(win_rows, WIN_COLUMNS))]
     if failures:
         sections.append(("Failed runs", failures))
     if figure is not None:
         sections.append(("Figure", f"![Table 1 edits]({figure.name}): columns source, "
                          + ", ".join(common.METHODS[k].label for k in METHOD_KEYS) + ", intended shape."))
-    data = {"summary": summary, "wins": win_rows, "rows": rows, "settings": settings.describe(), "quick": args.quick,
-            "inputs": inputs, "references": refs, "features": ext_name, "machine": common.machine(),
-            "paper": PAPER_GIQA, "runs": str(root), "statuses": statuses}
-    written = common.write_report(stem, "Table 1: 2D mesh editing, k-NN GIQA", sections, data,
-                                  summary, columns)
-    print(common.markdown_table(summary, columns))
-    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure else [])))
+    stored = {"summary": summary, "wins": win_rows, **{k: v for k, v in data.items() if k not in ("summary", "wins")}}
+    return sections, stored, summary
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.from_json:
+        data, stem = common.stored_data(args.from_json, args.out)
+        figure = common.stored_figure(args.from_json.with_suffix(".png"))
+    else:
+        data, stem, figure = run(args)
+    sections, stored, summary = report(data, figure)
+    written = common.write_report(stem, "Table 1: 2D mesh editing, k-NN GIQA", sections, stored, summary, COLUMNS)
+    print(common.markdown_table(summary, COLUMNS))
+    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure and not args.from_json else [])))
     return 0
 
 

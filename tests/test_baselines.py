@@ -66,7 +66,7 @@ def test_two_point_3d_edit_is_turned_to_the_source_orientation(tmp_path):
     assert turned == [0]
     np.testing.assert_allclose(V_turned, out, atol=1e-9)
     np.testing.assert_allclose(_edge_lengths(V_turned, m.F), _edge_lengths(out, m.F), atol=1e-9)
-    report = run_arap_to_folder(m, e, tmp_path / "out", resolution=32)
+    _, report = run_arap_to_folder(m, e, tmp_path / "out", resolution=32)
     assert report["status"] == "complete" and report["handle_error_after"] < 1e-9
 
 
@@ -82,7 +82,7 @@ def test_well_constrained_3d_edit_is_left_as_igl_returns_it(tmp_path):
     assert turned == [] and np.array_equal(V, out.V)  # negative control: nothing to fix, nothing changed
     check_deformed(m.V, out.V, what="ARAP")
     np.testing.assert_allclose(out.V[h], e.handle_targets[0], atol=1e-9)
-    report = run_arap_to_folder(m, e, tmp_path / "out", resolution=32)
+    _, report = run_arap_to_folder(m, e, tmp_path / "out", resolution=32)
     assert report["status"] == "complete" and report["handle_error_after"] < 1e-9
     assert json.loads((tmp_path / "out" / "report.json").read_text())["status"] == "complete"
     assert (tmp_path / "out" / "deformed.obj").is_file()

@@ -81,7 +81,7 @@ def test_api_embedded_prior_with_lora_cache(inputs):
 
 
 def test_cli_stable_diffusion_tiny_model(inputs, tmp_path_factory):
-    from tiny_sd import save_pipeline
+    from experiments.tiny_sd import save_pipeline
 
     m, e, d = inputs
     model = save_pipeline(tmp_path_factory.mktemp("sd") / "tiny-sd")

@@ -61,22 +61,14 @@ def shared(tmp_path_factory, prior_dir):
 # Shared pieces
 
 
-def test_synth_tasks_use_benchmark_seeds_and_extend_each_other():
-    from apap_mi.synth import edit_names, family
+def test_synth_tasks_are_the_benchmark_edits():
+    from apap_mi.synth.benchmark import VALIDATION_SEED_START, benchmark_edits
 
-    short, long = common.synth_tasks("2d", 4), common.synth_tasks("2d", 11)
-    assert long[:4] == short  # a longer benchmark extends a shorter one
-    assert len({t.id for t in long}) == 11
-    assert len({t.category for t in long}) >= 9  # categories in turn
-    for t in long:
-        assert t.seed >= common.BENCHMARK_SEED_START
-        fam = family(t.category)
-        assert t.edit_name in edit_names(fam, fam.sample(t.seed), "2d")
-    with pytest.raises(ValueError, match="benchmark seeds"):
-        common.synth_tasks("3d", 1, first_seed=common.REFERENCE_SEEDS.start)
-    # GIQA references, prior training and the benchmark never share a seed
-    assert set(common.REFERENCE_SEEDS).isdisjoint(common.TRAIN_SEEDS)
-    assert max(common.REFERENCE_SEEDS) < common.BENCHMARK_SEED_START
+    tasks = common.synth_tasks("2d", 4, planar_vertices=500)
+    assert [(t.category, t.seed, t.edit_name, t.dim) for t in tasks] == \
+        [(e.category, e.seed, e.edit_name, e.dim) for e in benchmark_edits("2d", 4)]
+    assert [t.id for t in tasks] == [e.id for e in benchmark_edits("2d", 4)] and {t.planar_vertices for t in tasks} == {500}
+    assert common.synth_tasks("3d", 1, first_seed=VALIDATION_SEED_START)[0].seed == VALIDATION_SEED_START
 
 
 def test_summary_wins_and_tables(tmp_path):
@@ -118,20 +110,6 @@ def test_settings_tag_follows_settings_and_weights(prior_dir, tmp_path):
     assert common.RunSettings(prior="tiny", model=str(other), iters_first=4).tag() != a.tag()  # retrained prior
     with pytest.raises(SystemExit, match="no embedded prior weights"):
         common.RunSettings(prior="tiny", model=str(tmp_path)).tag()
-
-
-def test_reference_side_view_looks_like_the_2d_mesh_it_scores():
-    """The GIQA references of 2D edits (side views of exact builds) match the renders of the 2D meshes."""
-    from apap_mi.synth import family
-
-    task = common.synth_tasks("2d", 1, ["chair"], planar_vertices=600)[0]
-    inst = task.load()
-    fam = family(task.category)
-    ref = common.giqa_side_view(fam.build(fam.sample(task.seed), remesh=False))[0]
-    mine = common.giqa_renders(inst.source, planar=True)[0]
-    assert np.abs(ref - mine).mean() < 0.03  # outline pixels differ, the picture is the same
-    other = common.giqa_side_view(fam.build(fam.sample(task.seed + 1), remesh=False))[0]
-    assert np.abs(other - mine).mean() > 2 * np.abs(ref - mine).mean()  # and another chair does differ
 
 
 def test_batch_resumes_keeps_finished_runs_and_records_failures(tmp_path):
@@ -180,6 +158,14 @@ def _summary(path: Path) -> dict:
     return {s["key"]: s for s in json.loads(path.read_text())["summary"]}
 
 
+def _regenerates(name: str, out: Path, stem: str, extra=(), suffixes=(".md", ".csv", ".json")) -> None:
+    """``--from-json`` of a table the script wrote rewrites the same files, byte for byte."""
+    again = out / "again"
+    assert script(name).main(["--from-json", str(out / f"{stem}.json"), "--out", str(again), *extra]) == 0
+    for suffix in suffixes:
+        assert (again / f"{stem}{suffix}").read_bytes() == (out / f"{stem}{suffix}").read_bytes(), suffix
+
+
 def test_table1_quick_and_user_study_folders(shared):
     runs, out, flags = shared
     assert script("table1_giqa").main([*flags, "--edits", "1", "--planar-vertices", "400", "--figure-edits", "1"]) == 0
@@ -193,6 +179,7 @@ def test_table1_quick_and_user_study_folders(shared):
     from PIL import Image
 
     assert Image.open(out / "table1_giqa_quick.png").size[0] > 7 * 160  # 7 columns of 160 px
+    _regenerates("table1_giqa", out, "table1_giqa_quick")
     # the ARAP vs Ours folders build a questionnaire with experiments/user_study.py
     study = next(runs.glob("*/study_2d"))
     assert sorted(p.name for p in next(study.iterdir()).iterdir()) == ["apap.png", "arap.png", "markers.json", "source.png"]
@@ -244,6 +231,7 @@ def test_ablation_quick_reuses_table1_runs(shared):
         assert s[k]["n"] == 1, k
     assert [p.stat().st_mtime_ns for p in table1_runs] == stamp  # shared, not rerun
     assert (out / "ablation_2d_quick.png").is_file()
+    _regenerates("ablation_2d", out, "ablation_2d_quick")
 
 
 @pytest.mark.slow
@@ -259,6 +247,7 @@ def test_synth_plausibility_and_fig3d_quick(shared):
         assert s["intended"]["chamfer_to_intended"] == 0.0 and s["intended"]["family_distance"] < 0.05
         assert {w["n"] for w in data["dims"][dim]["wins"]} == {1}
     assert (out / "synth_plausibility_quick_2d.png").is_file() and (out / "synth_plausibility_quick_3d.png").is_file()
+    _regenerates("synth_plausibility", out, "synth_plausibility_quick", ["--n-reference", "12"])
     # other methods on validation seeds: every method with SDS is compared with each baseline present
     argv_v = [*flags, "--edits-2d", "1", "--edits-3d", "0", "--planar-vertices", "400", "--categories", "stool",
               "--split", "validation", "--methods", "ours_wsds_0.3", "lh_only", "--name", "validation"]
@@ -266,6 +255,8 @@ def test_synth_plausibility_and_fig3d_quick(shared):
     v = json.loads((out / "validation_quick.json").read_text())
     assert [t.split("_")[2] for t in v["dims"]["2d"]["tasks"]] == ["30000"] and "3d" not in v["dims"]
     assert {(w["method"], w["vs"]) for w in v["dims"]["2d"]["wins"]} == {("Ours (w_sds 0.3)", "Ours (L_h only)")}
+    with pytest.raises(SystemExit, match="--methods ours_wsds_0.3 lh_only"):  # the flags of the command that wrote it
+        script("synth_plausibility").main(["--from-json", str(out / "validation_quick.json"), "--out", str(out / "x")])
     i = flags.index("--n-reference")  # fig3d_compare scores no GIQA
     fig_flags = flags[:i] + flags[i + 2:]
     assert script("fig3d_compare").main([*fig_flags, "--categories", "stool", "--size", "48", "--render-spp", "2"]) == 0
@@ -273,6 +264,7 @@ def test_synth_plausibility_and_fig3d_quick(shared):
 
     w, h = Image.open(out / "fig3d_compare_quick.png").size
     assert w > 9 * 48 and h > 48
+    _regenerates("fig3d_compare", out, "fig3d_compare_quick", suffixes=(".md", ".json"))
 
 
 @pytest.mark.slow
@@ -292,3 +284,26 @@ def test_bench_deform_quick(tmp_path):
     (row,) = data["rows"]
     assert row["case"] == "2d" and row["M"] == 3 and 3000 < row["faces"] < 7000
     assert 0 < row["stage1_s"] <= row["total_s"] and 0.1 < row["peak_gb"] < 8
+    _regenerates("bench_deform", tmp_path, "bench_deform_quick", ["--frame-every", "0"], suffixes=(".md", ".json"))
+
+
+STORED_TABLES = [  # (script, results stem, the flags of the command that wrote it, files written)
+    ("table1_giqa", "table1_giqa", [], (".md", ".csv", ".json")),
+    ("ablation_2d", "ablation_2d", [], (".md", ".csv", ".json")),
+    ("synth_plausibility", "synth_plausibility",
+     ["--methods", "ours", "ours_tmax_0.5", "ours_tmax_0.5_lr2_3e-4", "lh_only", "arap"], (".md", ".csv", ".json")),
+    ("synth_plausibility", "sds_strength", ["--split", "validation", "--name", "sds_strength", "--methods", "ours",
+                                             "ours_lr2_3e-4", "ours_wsds_0.3", "ours_tmax_0.5", "ours_tmax_0.3",
+                                             "ours_tmax_0.5_lr2_3e-4", "lh_only", "arap"], (".md", ".csv", ".json")),
+    ("fig3d_compare", "fig3d_compare", [], (".md", ".json")),
+    ("bench_deform", "bench_deform", [], (".md", ".json")),
+]
+
+
+@pytest.mark.parametrize("name, stem, flags, suffixes", STORED_TABLES, ids=[t[1] for t in STORED_TABLES])
+def test_stored_tables_regenerate_from_their_json(tmp_path, name, stem, flags, suffixes):
+    """Every table in experiments/results/ is what the script writes from the rows stored in its JSON."""
+    results = common.RESULTS
+    assert script(name).main(["--from-json", str(results / f"{stem}.json"), "--out", str(tmp_path), *flags]) == 0
+    for suffix in suffixes:
+        assert (tmp_path / f"{stem}{suffix}").read_bytes() == (results / f"{stem}{suffix}").read_bytes(), suffix

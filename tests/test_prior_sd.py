@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from apap_mi.prior import NoPrior, load_prior
 from apap_mi.prior import lora as L
 from apap_mi.prior.sd import DEFAULT_MODEL, ModelNotFoundError, StableDiffusionPrior, resolve_model
-from tiny_sd import save_pipeline
+from experiments.tiny_sd import save_pipeline
 
 
 @pytest.fixture(scope="module", autouse=True)

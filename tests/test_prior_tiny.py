@@ -19,10 +19,8 @@ from apap_mi.prior.tiny import (
     match_category,
     save_tiny,
 )
+from apap_mi.synth.benchmark import REFERENCE_SEEDS
 from apap_mi.prior.train_tiny import (
-    REFERENCE_SEEDS,
-    TRAIN_SEEDS,
-    BENCHMARK_SEED_START,
     RenderSet,
     TrainConfig,
     composite_batch,
@@ -90,10 +88,6 @@ def test_categories_and_null_class():
     assert match_category("Floor lamp", ("floor_lamp",)) == "floor_lamp" == match_category("floor_lamp_3", ("floor_lamp",))
     assert match_category("lamp", ("floor_lamp",)) is None  # a part of a category name is not that category
     assert match_category("dining tables", ("table",)) == "table" and match_category("tablet", ("table",)) is None
-
-
-def test_seed_ranges_are_disjoint():
-    assert TRAIN_SEEDS.stop <= REFERENCE_SEEDS.start and REFERENCE_SEEDS.stop <= BENCHMARK_SEED_START
 
 
 # -- SDS --------------------------------------------------------------------------------------------

@@ -183,8 +183,8 @@ def test_planar_edit_is_a_textured_2d_mesh_with_the_edit_projected():
 
 @pytest.mark.parametrize("method", ["silhouette", "image"])
 def test_side_view_area_matches_the_table_front(method):
-    from apap_mi.geometry.mesh import double_areas
-    from apap_mi.synth import PlanarConfig, planar_from_mesh, unit_frame
+    from apap_mi.geometry.mesh import double_areas, unit_box
+    from apap_mi.synth import PlanarConfig, planar_from_mesh
 
     fam = family("table")
     p = fam.sample(6)
@@ -192,7 +192,7 @@ def test_side_view_area_matches_the_table_front(method):
     view = planar_from_mesh(exact, config=PlanarConfig(method=method, n_vertices=1500))
     # front view: the top (width x thickness) and two legs (front and back legs coincide)
     metres2 = p.width * p.top_thickness + 2 * p.leg_thickness * (p.height - p.top_thickness)
-    scale = unit_frame(fam.build_raw(p, remesh=False)[0]).scale * view.frame.scale
+    scale = unit_box(fam.build_raw(p, remesh=False)[0]).scale * view.frame.scale
     area = 0.5 * double_areas(view.mesh.V, view.mesh.F).sum()
     assert area == pytest.approx(metres2 * scale**2, rel=1e-6 if method == "silhouette" else 0.03)
     assert view.mesh.is_planar and _min_angles_deg(view.mesh.V, view.mesh.F).min() > 20.0
@@ -234,6 +234,75 @@ def test_synth_command_writes_the_apap_bench_layout(tmp_path):
             assert np.array_equal(by_position.handle_ids, e.handle_ids)
             target = load_mesh(bench_edit.handles_file.parent / "target.obj", normalise=False)
             assert np.allclose(target.V, e.target.V, atol=1e-6)
+
+
+def test_seed_splits_are_disjoint():
+    """GIQA references, prior training, benchmark and validation edits never share a seed."""
+    from apap_mi.synth import benchmark as b
+
+    splits = [b.TRAIN_SEEDS, b.REFERENCE_SEEDS, b.BENCHMARK_SEEDS, b.VALIDATION_SEEDS]
+    for i, a in enumerate(splits):
+        for c in splits[i + 1:]:
+            assert a.stop <= c.start  # in order and disjoint
+    assert (b.BENCHMARK_SEED_START, b.VALIDATION_SEED_START) == (b.BENCHMARK_SEEDS.start, b.VALIDATION_SEEDS.start)
+
+
+def test_benchmark_edits_use_the_benchmark_seeds_and_extend_each_other():
+    from apap_mi.synth.benchmark import BENCHMARK_SEEDS, REFERENCE_SEEDS, VALIDATION_SEEDS, benchmark_edits
+
+    short, long = benchmark_edits("2d", 4), benchmark_edits("2d", 11)
+    assert long[:4] == short  # a longer benchmark extends a shorter one
+    assert len({e.id for e in long}) == 11
+    assert len({e.category for e in long}) >= 9  # categories in turn
+    for e in long:
+        assert e.seed in BENCHMARK_SEEDS and e.id == f"2d_{e.category}_{e.seed}_{e.edit_name}"
+        fam = family(e.category)
+        assert e.edit_name in edit_names(fam, fam.sample(e.seed), "2d")
+    validation = benchmark_edits("3d", 2, ["table"], first_seed=VALIDATION_SEEDS.start)
+    assert [e.seed for e in validation] == [VALIDATION_SEEDS.start, VALIDATION_SEEDS.start + 1]
+    with pytest.raises(ValueError, match="benchmark seeds"):
+        benchmark_edits("3d", 1, first_seed=REFERENCE_SEEDS.start)
+
+
+def test_benchmark_edit_builds_the_named_edit():
+    from apap_mi.synth.benchmark import benchmark_edits
+
+    (e,) = benchmark_edits("3d", 1, ["stool"])
+    built = e.build()
+    assert (built.category, built.seed, built.edit_name, built.dim) == (e.category, e.seed, e.edit_name, e.dim)
+    assert np.array_equal(built.handle_targets, make_edit(e.category, e.seed, e.edit_name, "3d").handle_targets)
+
+
+def _imports(path) -> set[str]:
+    """Modules ``path`` imports anywhere (also inside functions), as dotted names."""
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+    return out
+
+
+def test_synth_and_metrics_have_no_import_cycle():
+    """A module of apap_mi.synth or apap_mi.metrics never imports, even lazily, what imports it."""
+    from pathlib import Path
+
+    root = Path(apap_mi.__file__).parent
+    files = {}
+    for package in ("synth", "metrics"):
+        for f in sorted((root / package).glob("*.py")):
+            name = f"apap_mi.{package}" + ("" if f.stem == "__init__" else f".{f.stem}")
+            files[name] = f
+    graph = {name: {m for m in _imports(f) if m in files and m != name} for name, f in files.items()}
+
+    def reaches(start, goal, seen=()):
+        return any(m == goal or (m not in seen and reaches(m, goal, (*seen, m))) for m in graph[start])
+
+    cycles = [name for name in graph if reaches(name, name)]
+    assert not cycles, f"import cycles through {cycles}"
 
 
 @pytest.mark.slow

@@ -19,6 +19,6 @@ def run(args: argparse.Namespace) -> int:
     from apap_mi.baselines import run_arap_to_folder
 
     mesh, edit = load_inputs(args)
-    report = run_arap_to_folder(mesh, edit, args.out, resolution=args.resolution, max_iter=args.max_iter)
+    _, report = run_arap_to_folder(mesh, edit, args.out, resolution=args.resolution, max_iter=args.max_iter)
     print(f"[apap-mi] ARAP handle error {report['handle_error_before']:.4f} -> {report['handle_error_after']:.4f}; wrote {args.out}")
     return 0

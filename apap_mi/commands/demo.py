@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"[apap-mi demo] {mesh.name}: {len(mesh.V)} vertices, {len(mesh.F)} faces, prior '{args.prior}'")
     t0 = time.perf_counter()
     result = deform(mesh, edit, config, out_dir=args.out)
-    arap = run_arap_to_folder(mesh, edit, args.out / "arap", resolution=result.config.picture_resolution)
+    _, arap = run_arap_to_folder(mesh, edit, args.out / "arap", resolution=result.config.picture_resolution)
     print(
         f"[apap-mi demo] done in {time.perf_counter() - t0:.0f} s. Handle error (normalised units): "
         f"APAP {result.handle_error_after:.4f}, ARAP {arap['handle_error_after']:.4f}, before {result.handle_error_before:.4f}\n"

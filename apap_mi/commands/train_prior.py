@@ -75,7 +75,8 @@ def add_parser(sub) -> None:
 
 def _load_or_render(args, image_size: int):
     """(train, heldout, how they were made): given files, the DIR cache, or fresh renders of the families."""
-    from apap_mi.prior.train_tiny import REFERENCE_SEEDS, TRAIN_SEEDS, RenderSet, generate_renders, synth_renderer
+    from apap_mi.prior.train_tiny import RenderSet, generate_renders, synth_renderer
+    from apap_mi.synth.benchmark import REFERENCE_SEEDS, TRAIN_SEEDS
 
     if args.data is not None:
         train = RenderSet.load(args.data)

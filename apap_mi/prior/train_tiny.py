@@ -25,18 +25,7 @@ import torch.nn.functional as F_nn
 
 from apap_mi.prior.tiny import add_noise, build_scheduler, build_unet, save_tiny
 from apap_mi.prior.tiny_config import TinyPriorConfig, TrainConfig
-
-# Seed ranges of APAP-Synth family samples. Disjoint, so the prior never trains on the shapes that
-# the reference set (k-NN GIQA) or the benchmark edits are drawn from.
-TRAIN_SEEDS = range(0, 10_000)
-"""Seeds whose renders train the embedded prior."""
-REFERENCE_SEEDS = range(10_000, 11_000)
-"""Seeds of the reference set (held-out denoising loss, GIQA reference renders)."""
-BENCHMARK_SEED_START = 20_000
-"""First seed of benchmark edits; every benchmark seed is >= this."""
-VALIDATION_SEED_START = 30_000
-"""First seed of validation edits, for choosing settings without looking at the benchmark (benchmark
-batches take seed 20000 + k in round k, far fewer than 10000 rounds)."""
+from apap_mi.synth.benchmark import REFERENCE_SEEDS, TRAIN_SEEDS  # the seed splits are defined there
 
 CHECKPOINT_FILE = "checkpoint.pt"
 

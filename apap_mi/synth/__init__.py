@@ -14,31 +14,23 @@ side view::
     edit = make_edit("table", 0, fam.edits(theta)[0][0], dim="2d")
     edit.source, edit.target, edit.to_edit()    # 2D mesh, intended shape, apap_mi.edit.Edit
 
+The benchmark's seed splits and its list of edits are in :mod:`apap_mi.synth.benchmark`.
+
 Objects are built in metres standing on y = 0; their side view (the 2D rig: camera on +z, +y up)
 shows the profile that the family's edits change.
 """
 
-from apap_mi.synth.family import EditSpec, Family, as_dict, param, ranges, shape_fields, unit_frame
-from apap_mi.synth.furniture import BOOKSHELF, CHAIR, SOFA, STOOL, TABLE
-from apap_mi.synth.household import BOTTLE, FLOOR_LAMP, MUG, VASE
+from apap_mi.synth.family import EditSpec, Family, as_dict, param, ranges, shape_fields
 from apap_mi.synth.primitives import BuildError, Part
+from apap_mi.synth.catalog import CATEGORIES, FAMILIES, family
 from apap_mi.synth.edits import REGION_RADIUS, SynthEdit, edit_names, make_edit, make_edits, planar_edit
 from apap_mi.synth.planar import PlanarConfig, PlanarView, planar_from_mesh
-
-FAMILIES: tuple[Family, ...] = (TABLE, CHAIR, STOOL, FLOOR_LAMP, MUG, BOTTLE, BOOKSHELF, SOFA, VASE)
-CATEGORIES: tuple[str, ...] = tuple(f.name for f in FAMILIES)
-
-
-def family(name: str) -> Family:
-    """The family of category ``name`` (one of :data:`CATEGORIES`)."""
-    for f in FAMILIES:
-        if f.name == name:
-            return f
-    raise KeyError(f"unknown category '{name}'; choose one of {', '.join(CATEGORIES)}")
-
+from apap_mi.synth.benchmark import (
+    BENCHMARK_SEEDS, REFERENCE_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS, BenchmarkEdit, benchmark_edits)
 
 __all__ = [
-    "BuildError", "CATEGORIES", "EditSpec", "FAMILIES", "Family", "Part", "PlanarConfig", "PlanarView",
-    "REGION_RADIUS", "SynthEdit", "as_dict", "edit_names", "family", "make_edit", "make_edits", "param", "planar_edit",
-    "planar_from_mesh", "ranges", "shape_fields", "unit_frame",
+    "BENCHMARK_SEEDS", "BenchmarkEdit", "BuildError", "CATEGORIES", "EditSpec", "FAMILIES", "Family", "Part",
+    "PlanarConfig", "PlanarView", "REFERENCE_SEEDS", "REGION_RADIUS", "SynthEdit", "TRAIN_SEEDS", "VALIDATION_SEEDS",
+    "as_dict", "benchmark_edits", "edit_names", "family", "make_edit", "make_edits", "param", "planar_edit",
+    "planar_from_mesh", "ranges", "shape_fields",
 ]

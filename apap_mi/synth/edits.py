@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from apap_mi.geometry.mesh import Mesh
-from apap_mi.synth.family import Family, as_dict, unit_frame
+from apap_mi.geometry.mesh import Mesh, unit_box
+from apap_mi.synth.catalog import family
+from apap_mi.synth.family import Family, as_dict
 from apap_mi.synth.planar import PlanarConfig, planar_from_mesh
 
 REGION_RADIUS = 0.01
@@ -72,10 +73,6 @@ class SynthEdit:
         from apap_mi.edit import Edit
 
         return Edit(self.handle_ids, self.handle_targets, self.anchor_ids, self.anchor_positions, self.region_radius)
-
-    def edit_json(self) -> dict:
-        """The edit JSON (handles/anchors by position), in the source mesh file's units."""
-        return self.to_edit().to_json(self.source)
 
     def metadata(self) -> dict:
         return {
@@ -148,15 +145,13 @@ def make_edits(category: str, seed: int, names: list[str] | None = None, dim: st
 
     ``names`` defaults to every edit of the sample that shows in ``dim`` (:func:`edit_names`).
     """
-    from apap_mi.synth import family
-
     _check_dim(dim)
     fam = family(category)
     params = fam.sample(seed)
     names = edit_names(fam, params, dim) if names is None else list(names)
     specs = [fam.edit_spec(params, n) for n in names]  # fails early on an unknown name
     V, F, L, parts = fam.build_raw(params)
-    frame = unit_frame(V)
+    frame = unit_box(V, what=f"{category} seed {seed}")
     source = fam.mesh_from_raw(V, F, L, parts, frame)
     part_names = tuple(p.name for p in parts)
     view = planar_from_mesh(source, L, planar) if dim == "2d" else None

@@ -15,14 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from apap_mi.geometry.mesh import Mesh, Normalization
+from apap_mi.geometry.mesh import Mesh, Normalization, unit_box
 from apap_mi.synth.primitives import Part, assemble, label_vertices, union_arrays
-
-
-def unit_frame(V: np.ndarray) -> Normalization:
-    """The map metres -> unit cube of :func:`apap_mi.geometry.normalize` for vertices ``V`` (V, 3)."""
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    return Normalization(center=0.5 * (lo + hi), scale=1.0 / float(np.max(hi - lo)))
 
 
 def param(default: float, lo: float, hi: float, doc: str, integer: bool = False, shape: bool = True):
@@ -136,11 +130,11 @@ class Family:
         """build(θ): one connected watertight manifold mesh, normalised to the unit cube, part colours.
 
         The mesh's ``normalization`` is the identity: the unit cube is the frame of every file the
-        synthesiser writes (``unit_frame`` of the raw vertices converts from metres). ``remesh=False``:
+        synthesiser writes (:func:`apap_mi.geometry.unit_box` of the raw vertices converts from metres). ``remesh=False``:
         see :meth:`build_raw`.
         """
         V, F, labels, parts = self.build_raw(params, remesh)
-        return self.mesh_from_raw(V, F, labels, parts, unit_frame(V))
+        return self.mesh_from_raw(V, F, labels, parts, unit_box(V, what=f"the {self.name}"))
 
     def mesh_from_raw(self, V, F, labels, parts, frame: Normalization) -> Mesh:
         """The mesh of raw vertices ``V`` (V, 3) metres mapped into ``frame`` (metres -> unit cube)."""

@@ -75,31 +75,44 @@ def rasterize(P: np.ndarray, F: np.ndarray, depth: np.ndarray, resolution: int):
     pix_all, tri_all, bary_all, z_all = [], [], [], []
     ends = np.cumsum(count)
     start_tri = 0
-    while start_tri < len(F):
+    while start_tri < len(F):  # chunks of about _CHUNK candidate pixels
         base = ends[start_tri - 1] if start_tri else 0
-        stop_tri = int(np.searchsorted(ends, base + _CHUNK, side="right"))
-        stop_tri = max(stop_tri, start_tri + 1)
-        tris = np.arange(start_tri, stop_tri)
-        c = count[tris]
-        tri = np.repeat(tris, c)
-        local = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
-        jj = j0[tri] + local % np.maximum(nx[tri], 1)
-        ii = i0[tri] + local // np.maximum(nx[tri], 1)
-        px, py = jj + 0.5, ii + 0.5
-        # barycentric coordinates from signed sub-areas (either orientation)
-        a, b, cc = A[tri], B[tri], C[tri]
-        w0 = (b[:, 0] - px) * (cc[:, 1] - py) - (b[:, 1] - py) * (cc[:, 0] - px)
-        w1 = (cc[:, 0] - px) * (a[:, 1] - py) - (cc[:, 1] - py) * (a[:, 0] - px)
-        w2 = (a[:, 0] - px) * (b[:, 1] - py) - (a[:, 1] - py) * (b[:, 0] - px)
-        W = np.column_stack([w0, w1, w2]) / area[tri, None]
-        inside = np.all(W >= -1e-9, axis=1)
-        tri, W = tri[inside], W[inside]
-        pix_all.append(ii[inside] * R + jj[inside])
+        stop_tri = max(int(np.searchsorted(ends, base + _CHUNK, side="right")), start_tri + 1)
+        pix, tri, W = _covered_pixels(np.arange(start_tri, stop_tri), (A, B, C), area, (j0, i0, nx), count, R)
+        pix_all.append(pix)
         tri_all.append(tri)
         bary_all.append(W)
         z_all.append((W * depth[F[tri]]).sum(axis=1))
         start_tri = stop_tri
+    return _front_most(pix_all, tri_all, bary_all, z_all, R)
 
+
+def _covered_pixels(tris, corners, area, boxes, count, R: int):
+    """(pixel index, triangle, barycentric (N, 3)) of the pixel centres that the triangles ``tris`` cover.
+
+    Each triangle is tried at the ``count`` pixel centres of its box (first column ``j0``, first row
+    ``i0``, ``nx`` columns).
+    """
+    A, B, C = corners
+    j0, i0, nx = boxes
+    c = count[tris]
+    tri = np.repeat(tris, c)
+    local = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
+    jj = j0[tri] + local % np.maximum(nx[tri], 1)
+    ii = i0[tri] + local // np.maximum(nx[tri], 1)
+    px, py = jj + 0.5, ii + 0.5
+    # barycentric coordinates from signed sub-areas (either orientation)
+    a, b, cc = A[tri], B[tri], C[tri]
+    w0 = (b[:, 0] - px) * (cc[:, 1] - py) - (b[:, 1] - py) * (cc[:, 0] - px)
+    w1 = (cc[:, 0] - px) * (a[:, 1] - py) - (cc[:, 1] - py) * (a[:, 0] - px)
+    w2 = (a[:, 0] - px) * (b[:, 1] - py) - (a[:, 1] - py) * (b[:, 0] - px)
+    W = np.column_stack([w0, w1, w2]) / area[tri, None]
+    inside = np.all(W >= -1e-9, axis=1)
+    return ii[inside] * R + jj[inside], tri[inside], W[inside]
+
+
+def _front_most(pix_all, tri_all, bary_all, z_all, R: int):
+    """(R, R) face and (R, R, 3) barycentric images: per pixel, the covering triangle of largest depth."""
     face = -np.ones(R * R, dtype=np.int64)
     bary = np.zeros((R * R, 3))
     if pix_all:

@@ -2,8 +2,8 @@
 
 ``save_pipeline(directory, tiny_configs())`` writes a diffusers directory (``model_index.json``, ``unet/``,
 ``vae/``, ``text_encoder/``, ``tokenizer/``, ``scheduler/``) that loads exactly like a downloaded
-``stabilityai/stable-diffusion-2-1-base``. ``sd21_base_configs()`` has the real model's layer sizes, for
-timing.
+``stabilityai/stable-diffusion-2-1-base``: the tests' SD pipeline. ``sd21_base_configs()`` has the real
+model's layer sizes, for timing (``experiments/bench_prior.py``).
 
 The tokenizer is a real CLIP byte-level BPE tokenizer with a minimal vocabulary: the 256 byte symbols,
 each also as an end-of-word symbol, and the two special tokens, with no merges, so every word is spelled
