@@ -841,6 +841,19 @@ def stored_figure(path: Path) -> Path | None:
     return path if path.is_file() else None
 
 
+def stored_or_run(args, run) -> tuple[dict, Path, Path | None]:
+    """(data, stem, figure): the stored results of ``--from-json`` with the figure beside them, or ``run(args)``."""
+    if args.from_json:
+        data, stem = stored_data(args.from_json, args.out)
+        return data, stem, stored_figure(args.from_json.with_suffix(".png"))
+    return run(args)
+
+
+def print_written(written: list[Path], figure: Path | None, from_json) -> None:
+    """The files a script wrote (a stored figure is only linked, not written again)."""
+    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure and not from_json else [])))
+
+
 def finished_pairs(rows: list[dict], ours: str = "ours", baseline: str = "arap") -> int:
     """Edits on which both ``ours`` and ``baseline`` finished (the user-study folders of a batch)."""
     done = lambda key: {r["task"] for r in rows if r["key"] == key and r.get("status") == "ok"}  # noqa: E731

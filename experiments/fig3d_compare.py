@@ -193,15 +193,11 @@ def report(data: dict, figure: Path | None) -> tuple[list[tuple[str, str]], list
 
 def main(argv=None) -> int:
     args = parse(argv)
-    if args.from_json:
-        data, stem = common.stored_data(args.from_json, args.out)
-        figure = common.stored_figure(args.from_json.with_suffix(".png"))
-    else:
-        data, stem, figure = run(args)
+    data, stem, figure = common.stored_or_run(args, run)
     sections, per_edit = report(data, figure)
     written = common.write_report(stem, "Fig. 3: 3D shape deformation, ARAP vs Ours", sections, data)
     print(common.markdown_table(per_edit, COLUMNS))
-    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure and not args.from_json else [])))
+    common.print_written(written, figure, args.from_json)
     return 0
 
 

@@ -136,15 +136,11 @@ def report(data: dict, figure: Path | None) -> tuple[list[tuple[str, str]], dict
 
 def main(argv=None) -> int:
     args = parse(argv)
-    if args.from_json:
-        data, stem = common.stored_data(args.from_json, args.out)
-        figure = common.stored_figure(args.from_json.with_suffix(".png"))
-    else:
-        data, stem, figure = run(args)
+    data, stem, figure = common.stored_or_run(args, run)
     sections, stored, summary = report(data, figure)
     written = common.write_report(stem, "Table 1: 2D mesh editing, k-NN GIQA", sections, stored, summary, COLUMNS)
     print(common.markdown_table(summary, COLUMNS))
-    print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure and not args.from_json else [])))
+    common.print_written(written, figure, args.from_json)
     return 0
 
 

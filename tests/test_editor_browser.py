@@ -5,11 +5,6 @@ from __future__ import annotations
 
 import base64
 import io
-import json
-import os
-import select
-import shutil
-import subprocess
 import time
 from pathlib import Path
 
@@ -17,72 +12,20 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from devtools import DevToolsPipe, chromium_path
+
 WINDOW = (1200, 800)
 
 
-def chromium_path() -> str | None:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
-
-
-class Browser:
-    """Headless Chromium driven through the DevTools protocol on pipes (--remote-debugging-pipe: fds 3, 4)."""
+class Browser(DevToolsPipe):
+    """One page in a software-WebGL Chromium of a fixed size."""
 
     def __init__(self, exe: str, profile: Path, size: tuple[int, int] = WINDOW):
-        import fcntl
-
-        cmd_r, cmd_w = os.pipe()
-        out_r, out_w = os.pipe()
-        high = [fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 10) for fd in (cmd_r, out_w)]
-
-        def child():  # in the child before exec: the pipe ends where Chromium expects them
-            os.dup2(high[0], 3)
-            os.dup2(high[1], 4)
-
-        flags = ["--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
-                 "--disable-quic", f"--user-data-dir={profile}", "--remote-debugging-pipe",
-                 f"--window-size={size[0]},{size[1]}", "about:blank"]
-        self.proc = subprocess.Popen([exe, *flags], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL, preexec_fn=child, close_fds=False)
-        for fd in (cmd_r, out_w, *high):
-            os.close(fd)
-        self._w, self._r = os.fdopen(cmd_w, "wb", buffering=0), out_r
-        self._buf, self._id, self.events = b"", 0, []
-        target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
-        self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+        super().__init__(exe, profile, window=size, extra_flags=("--use-angle=swiftshader", "--enable-unsafe-swiftshader"))
+        self.session = self.attach_page()
         self.send("Page.enable", session=self.session)
         self.send("Emulation.setDeviceMetricsOverride", {"width": size[0], "height": size[1],
                                                          "deviceScaleFactor": 1, "mobile": False}, session=self.session)
-
-    def _message(self, timeout: float) -> dict:
-        end = time.time() + timeout
-        while b"\0" not in self._buf:
-            if not select.select([self._r], [], [], max(0.0, end - time.time()))[0]:
-                raise TimeoutError("Chromium did not answer")
-            chunk = os.read(self._r, 1 << 20)
-            if not chunk:
-                raise RuntimeError("Chromium closed the pipe")
-            self._buf += chunk
-        msg, self._buf = self._buf.split(b"\0", 1)
-        return json.loads(msg)
-
-    def send(self, method: str, params: dict | None = None, session: str | None = None, timeout: float = 30):
-        self._id += 1
-        msg = {"id": self._id, "method": method, "params": params or {}}
-        if session:
-            msg["sessionId"] = session
-        self._w.write(json.dumps(msg).encode() + b"\0")
-        while True:
-            reply = self._message(timeout)
-            if reply.get("id") == self._id:
-                if "error" in reply:
-                    raise RuntimeError(f"{method}: {reply['error']}")
-                return reply.get("result", {})
-            self.events.append(reply)
 
     def open(self, url: str, timeout: float = 60) -> None:
         """Navigate to ``url`` and wait for its load event."""
@@ -112,16 +55,6 @@ class Browser:
             self.page("Input.dispatchMouseEvent", {"type": kind, "x": x, "y": y, "button": "left", "clickCount": 1,
                                                    "buttons": 1 if kind == "mousePressed" else 0})
             time.sleep(0.05)
-
-    def close(self) -> None:
-        try:
-            self.send("Browser.close", timeout=5)
-            self.proc.wait(10)
-        except (RuntimeError, TimeoutError, subprocess.TimeoutExpired):
-            self.proc.kill()
-            self.proc.wait()
-        self._w.close()
-        os.close(self._r)
 
 
 def wait_until(condition, timeout: float, what: str, step: float = 0.2):

@@ -6,10 +6,6 @@ import base64
 import importlib.util
 import io
 import json
-import os
-import select
-import shutil
-import subprocess
 import sys
 import time
 from html.parser import HTMLParser
@@ -18,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+
+from devtools import DevToolsPipe, chromium_path
 
 _spec = importlib.util.spec_from_file_location("user_study", Path(__file__).parents[1] / "experiments" / "user_study.py")
 us = importlib.util.module_from_spec(_spec)
@@ -218,60 +216,15 @@ def test_command_line(tmp_path, capsys):
 # Headless Chromium, driven through the DevTools protocol over pipes (no driver needed)
 
 
-class Chromium:
-    """Chromium started with --remote-debugging-pipe: commands on its fd 3, replies on its fd 4."""
+class Chromium(DevToolsPipe):
+    """A page session with downloads allowed into ``downloads``."""
 
     def __init__(self, exe: str, profile: Path, downloads: Path):
-        import fcntl
-
-        cmd_r, cmd_w = os.pipe()
-        out_r, out_w = os.pipe()
-        hi = [fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 10) for fd in (cmd_r, out_w)]
-
-        def child():  # runs in the child before exec: put the pipe ends where Chromium expects them
-            os.dup2(hi[0], 3)
-            os.dup2(hi[1], 4)
-
-        flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 f"--user-data-dir={profile}", "--remote-debugging-pipe", "--window-size=1200,900", "about:blank"]
-        self.proc = subprocess.Popen([exe, *flags], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL, preexec_fn=child, close_fds=False)
-        for fd in (cmd_r, out_w, *hi):
-            os.close(fd)
-        self._w, self._r = os.fdopen(cmd_w, "wb", buffering=0), out_r
-        self._buf, self._id, self.events = b"", 0, []
+        super().__init__(exe, profile, window=(1200, 900))
         self.send("Browser.setDownloadBehavior", {"behavior": "allow", "downloadPath": str(downloads), "eventsEnabled": True})
-        target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
-        self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+        self.session = self.attach_page()
         for domain in ("Page", "Runtime"):
             self.send(f"{domain}.enable", session=self.session)
-
-    def _message(self, timeout: float) -> dict:
-        end = time.time() + timeout
-        while b"\0" not in self._buf:
-            if not select.select([self._r], [], [], max(0.0, end - time.time()))[0]:
-                raise TimeoutError("Chromium did not answer")
-            chunk = os.read(self._r, 1 << 20)
-            if not chunk:
-                raise RuntimeError("Chromium closed the pipe")
-            self._buf += chunk
-        msg, self._buf = self._buf.split(b"\0", 1)
-        return json.loads(msg)
-
-    def send(self, method: str, params: dict | None = None, session: str | None = None, timeout: float = 20):
-        self._id += 1
-        msg = {"id": self._id, "method": method, "params": params or {}}
-        if session:
-            msg["sessionId"] = session
-        self._w.write(json.dumps(msg).encode() + b"\0")
-        while True:
-            reply = self._message(timeout)
-            if reply.get("id") == self._id:
-                if "error" in reply:
-                    raise RuntimeError(f"{method}: {reply['error']}")
-                return reply.get("result", {})
-            self.events.append(reply)
 
     def wait_for(self, method: str, timeout: float = 20, **match) -> dict:
         end = time.time() + timeout
@@ -300,24 +253,6 @@ class Chromium:
         for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
             self.send("Input.dispatchMouseEvent", {"type": kind, "x": x, "y": y, "button": "left", "clickCount": 1},
                       session=self.session)
-
-    def close(self) -> None:
-        try:
-            self.send("Browser.close", timeout=5)
-            self.proc.wait(10)
-        except (RuntimeError, TimeoutError, subprocess.TimeoutExpired):
-            self.proc.kill()
-            self.proc.wait()
-        self._w.close()
-        os.close(self._r)
-
-
-def chromium_path() -> str | None:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
 
 
 def plan(key, form, ours_first, vigilance_right=True):
