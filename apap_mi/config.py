@@ -1,18 +1,21 @@
-"""The typed configuration of Alg. 1 (:class:`DeformConfig`); imports no torch, so the command line can
-check every setting before it loads anything heavy."""
+"""The typed configuration of Alg. 1 (:class:`DeformConfig`); imports neither torch nor numpy, so the
+command line builds its flags from it and checks every setting before it loads anything heavy."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from apap_mi.edit import Edit
 from apap_mi.errors import ConfigError
-from apap_mi.geometry.mesh import Mesh
 from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
 from apap_mi.presets import FIELDS as PRESET_FIELDS
 from apap_mi.presets import preset
+
+if TYPE_CHECKING:  # only for annotations: `apap-mi CMD --help` builds its flags from this module, without numpy
+    from apap_mi.edit import Edit
+    from apap_mi.geometry.mesh import Mesh
 
 
 def _flag(name: str) -> str:
