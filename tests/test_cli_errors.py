@@ -61,6 +61,7 @@ def _setup(d: Path) -> dict[str, Path]:
     files["no_target"] = _write(d / "no_target.json", json.dumps({"handles": [{"position": [1, 1, 0]}], "anchors": []}))
     files["range_handles"] = _write(d / "range.txt", "999 1.0 1.3 0.0\n")
     files["same_anchor"] = _write(d / "same.txt", "24 1.0 1.0 0.0\n")
+    files["twice"] = _write(d / "twice.txt", "24 1.0 1.3 0.0\n24 1.0 1.4 0.0\n")
     files["a_file"] = _write(d / "a_file.txt", "I am a file\n")
     (d / "not_a_run").mkdir()
     return files
@@ -82,6 +83,8 @@ CASES = [
      {}, r"out of range"),
     ("handle is an anchor", ["deform", "{mesh}", "--handles", "{handles}", "--anchors", "{same_anchor}", "--out", "{out}"],
      {}, r"both a handle and an anchor"),
+    ("duplicate handle index", ["deform", "{mesh}", "--handles", "{twice}", "--anchors", "{anchors}", "--out", "{out}"],
+     {}, r"listed twice"),
     ("no edit given", ["deform", "{mesh}", "--out", "{out}"], {}, r"--edit"),
     ("negative iterations", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--iters-first", "-5"], {},
      r"--iters-first must be 0 or more"),
