@@ -18,7 +18,11 @@ if TYPE_CHECKING:  # only for annotations: `apap-mi CMD --help` builds its flags
     from apap_mi.geometry.mesh import Mesh
 
 
-def _flag(name: str) -> str:
+CHOICES = {"prior": PRIORS, "init": INITS, "stages": STAGES, "look": LOOKS, "dim": ("auto", "2d", "3d")}
+"""The fields that take one of a fixed set of names (checked by ``validate``, offered by the CLI)."""
+
+
+def flag_name(name: str) -> str:
     """A config field as its command-line flag (``iters_first`` -> ``--iters-first``)."""
     return "--" + name.replace("_", "-")
 
@@ -109,28 +113,27 @@ class DeformConfig:
 
     def validate(self) -> "DeformConfig":
         """Raise :class:`ConfigError` naming the first setting outside its range; returns ``self``."""
-        for name, choices in (("prior", PRIORS), ("init", INITS), ("stages", STAGES), ("look", LOOKS),
-                              ("dim", ("auto", "2d", "3d"))):
+        for name, choices in CHOICES.items():
             if getattr(self, name) not in choices:
                 raise ConfigError(f"{name} must be one of {', '.join(map(repr, choices))}, got {getattr(self, name)!r}")
         for name in ("iters_first", "iters_second", "lora_steps", "checkpoint_every", "frame_every", "seed"):
             value = getattr(self, name)
             if value is not None and value < 0:
-                raise ConfigError(f"{_flag(name)} must be 0 or more, got {value}")
+                raise ConfigError(f"{flag_name(name)} must be 0 or more, got {value}")
         for name in ("resolution", "picture_resolution", "spp", "torch_threads"):
             value = getattr(self, name)
             if value is not None and value < 1:
-                raise ConfigError(f"{_flag(name)} must be at least 1, got {value}")
+                raise ConfigError(f"{flag_name(name)} must be at least 1, got {value}")
         for name in ("lr", "lr_second", "anchor_weight"):
             value = getattr(self, name)
             if value is not None and not (value > 0 and math.isfinite(value)):
-                raise ConfigError(f"{_flag(name)} must be a positive number, got {value}")
+                raise ConfigError(f"{flag_name(name)} must be a positive number, got {value}")
         for name in ("w_h", "w_sds", "region_radius"):
             value = getattr(self, name)
             if value is not None and not (value >= 0 and math.isfinite(value)):
-                raise ConfigError(f"{_flag(name)} must be a finite number >= 0, got {value}")
+                raise ConfigError(f"{flag_name(name)} must be a finite number >= 0, got {value}")
         if self.sds_t_max is not None and not 0 < self.sds_t_max <= 1:
-            raise ConfigError(f"{_flag('sds_t_max')} must lie in (0, 1] (a fraction of the prior's timesteps), "
+            raise ConfigError(f"{flag_name('sds_t_max')} must lie in (0, 1] (a fraction of the prior's timesteps), "
                               f"got {self.sds_t_max}")
         return self
 

@@ -43,12 +43,11 @@ def add_config_arguments(p: argparse.ArgumentParser, skip: tuple[str, ...] = ())
 
 
 def _add_field_flag(g, f: dataclasses.Field, doc: str) -> None:
-    from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
+    from apap_mi.config import CHOICES, flag_name
     from apap_mi.presets import FIELDS as PRESET_FIELDS
     from apap_mi.presets import describe
 
-    choices = {"prior": PRIORS, "init": INITS, "stages": STAGES, "look": LOOKS, "dim": ("auto", "2d", "3d")}
-    flag = "--" + f.name.replace("_", "-")
+    flag = flag_name(f.name)
     kind = str(f.type).replace(" | None", "").replace("None | ", "")
     if f.name in PRESET_FIELDS:
         default = f"preset: {describe(f.name)}"
@@ -59,7 +58,7 @@ def _add_field_flag(g, f: dataclasses.Field, doc: str) -> None:
     text = (doc + (f" ({default})" if default else "")).replace("%", "%%")
     if kind == "bool":
         if f.default is True:
-            g.add_argument("--no-" + f.name.replace("_", "-"), dest=f.name, action="store_const", const=False,
+            g.add_argument("--no-" + flag[2:], dest=f.name, action="store_const", const=False,
                            default=None, help="turn off: " + doc)
         elif f.default is False:
             g.add_argument(flag, dest=f.name, action="store_const", const=True, default=None, help=text)
@@ -69,15 +68,22 @@ def _add_field_flag(g, f: dataclasses.Field, doc: str) -> None:
     types = {"int": int, "float": float, "str": str}
     if kind not in types:
         raise TypeError(f"DeformConfig.{f.name}: no command-line type for {f.type!r}")
-    g.add_argument(flag, dest=f.name, type=types[kind], choices=choices.get(f.name), default=None, help=text)
+    g.add_argument(flag, dest=f.name, type=types[kind], choices=CHOICES.get(f.name), default=None, help=text)
+
+
+def given_config_fields(args: argparse.Namespace) -> dict:
+    """{DeformConfig field: value} of the config flags that were given (left-out flags are None)."""
+    from apap_mi.config import DeformConfig
+
+    names = {f.name for f in dataclasses.fields(DeformConfig)}
+    return {k: v for k, v in vars(args).items() if k in names and v is not None}
 
 
 def config_from_args(args: argparse.Namespace):
     """The DeformConfig of the flags that were given (the others keep the config's defaults)."""
     from apap_mi.config import DeformConfig
 
-    names = {f.name for f in dataclasses.fields(DeformConfig)}
-    return DeformConfig(**{k: v for k, v in vars(args).items() if k in names and v is not None})
+    return DeformConfig(**given_config_fields(args))
 
 
 COMMAND_FILE = "command.json"

@@ -6,10 +6,9 @@ edit.json. Binds to 127.0.0.1 by default: on a remote machine, forward the port
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
-from apap_mi.commands.deform import add_config_arguments, config_from_args
+from apap_mi.commands.deform import add_config_arguments, config_from_args, given_config_fields
 
 
 def add_parser(sub) -> None:
@@ -28,15 +27,13 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from apap_mi.commands._common import check_out_folder
-    from apap_mi.config import DeformConfig
     from apap_mi.errors import readable_file
 
     readable_file(args.mesh, "mesh file")
     if args.out is not None:
         check_out_folder(args.out)
     config_from_args(args).validate()  # a bad flag fails before the server starts
-    names = {f.name for f in dataclasses.fields(DeformConfig)}
-    overrides = {k: v for k, v in vars(args).items() if k in names and v is not None}
+    overrides = given_config_fields(args)
     from apap_mi.editor.app import EditorApp  # viser: only once the inputs are known to be good
 
     app = EditorApp(args.mesh, args.edit, args.out, host=args.host, port=args.port, overrides=overrides)
