@@ -71,7 +71,10 @@ class DeformConfig:
     """Grow anchors into regions of radius r (the paper does, in 2D and 3D)."""
     init: str = "lh"
     """FirstStage variant (Table 1): 'lh' (optimise L_h), 'arap' (ARAP result) or 'poisson'
-    (Poisson solve with the handles as hard constraints)."""
+    (Poisson solve with the handles as hard constraints); or, for an edit whose handles carry rotations,
+    'transforms' (J_0 turned by them, carried to the faces by geodesic weights: supplementary, complex
+    3D deformations; apap_mi.transforms; then L_h and the SecondStage from there) or
+    'transforms_poisson' (the turned J_0, then the 'poisson' solve from it, then the SecondStage)."""
     stages: str = "both"
     """'both' (Alg. 1), 'first' (L_h only) or 'second' (SecondStage from J_0)."""
     lora: bool = True
@@ -168,6 +171,12 @@ class DeformConfig:
     def runs_first_stage(self) -> bool:
         return self.stages in ("both", "first") or self.prior == "none"
 
+    @property
+    def optimises_first_stage(self) -> bool:
+        """The run makes the FirstStage's M iterations of L_h: init 'lh' or 'transforms' (the other
+        variants replace the FirstStage by their result)."""
+        return self.runs_first_stage and self.init in ("lh", "transforms")
+
 
 def prepare_edit(mesh: Mesh, edit: Edit, config: DeformConfig) -> Edit:
     """The edit as the optimiser uses it: validated, with region handles/anchors per the resolved config.
@@ -175,7 +184,7 @@ def prepare_edit(mesh: Mesh, edit: Edit, config: DeformConfig) -> Edit:
     The one place where the preset's region rule (the paper: handles grow in 2D only, anchors always)
     meets an edit; ARAP uses it too, so both methods see the same constraints.
     """
-    edit.validate(len(mesh.V))
+    edit.validate(len(mesh.V), mesh.V)
     edit = dataclasses.replace(edit, region_radius=config.region_radius)
     return edit.with_regions(mesh.V, handles=bool(config.region_handles), anchors=config.region_anchors)
 

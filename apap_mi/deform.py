@@ -28,9 +28,10 @@ from apap_mi.config import DeformConfig, prepare_edit  # noqa: F401  (this modul
 from apap_mi.edit import Edit
 from apap_mi.errors import UserError
 from apap_mi.geometry.mesh import Mesh, drop_small_components
-from apap_mi.geometry.operators import jacobians
+from apap_mi.geometry.operators import flatten_jacobians, jacobians
 from apap_mi.geometry.poisson import PoissonSystem
 from apap_mi.metrics import handle_error
+from apap_mi.options import TURNING_INITS
 
 
 
@@ -72,12 +73,13 @@ def handle_loss(V: torch.Tensor, handle_ids: torch.Tensor, T_h: torch.Tensor) ->
     return ((V[handle_ids] - T_h) ** 2).sum(dim=-1).mean()
 
 
-def poisson_init(mesh: Mesh, edit: Edit, G=None, M=None) -> np.ndarray:
+def poisson_init(mesh: Mesh, edit: Edit, G=None, M=None, J=None) -> np.ndarray:
     """J of the Poisson solve with the handles as hard constraints (Table 1, 'Poisson init.').
 
     argmin_V ||L V - G^T M J_0||^2 subject to V = T at the handles and the anchors, by eliminating
     the constrained rows; returns the Jacobians (F, 3, 3) of that V, which the anchored system of
-    Eqn. 4 reproduces exactly (so the handles are met at the start of the SecondStage).
+    Eqn. 4 reproduces exactly (so the handles are met at the start of the SecondStage). ``J``
+    (F, 3, 3) replaces J_0 = G V_0 (the turned field of 'transforms_poisson').
     """
     from scipy.sparse.linalg import splu
 
@@ -89,7 +91,7 @@ def poisson_init(mesh: Mesh, edit: Edit, G=None, M=None) -> np.ndarray:
     b = np.concatenate([edit.anchor_ids, edit.handle_ids])
     T = np.concatenate([edit.anchor_targets, edit.handle_targets])
     free = np.setdiff1d(np.arange(len(mesh.V)), b)
-    r = G.T @ (M @ (G @ mesh.V))  # G^T M J_0 with J_0 = G V_0
+    r = G.T @ (M @ (G @ mesh.V if J is None else flatten_jacobians(np.asarray(J))))  # G^T M J_0, J_0 = G V_0
     L_f, L_b = L[:, free], L[:, b]
     V = mesh.V.copy()
     V[b] = T
@@ -464,18 +466,39 @@ def build_renderers(mesh: Mesh, config: DeformConfig, pictures_needed: bool):
     return renderer, pictures
 
 
+def transforms_init(problem: Problem) -> torch.Tensor:
+    """J_0 turned by the edit's handle rotations (:func:`apap_mi.transforms.transformed_jacobians`)."""
+    from apap_mi.transforms import transformed_jacobians
+
+    system = problem.system
+    J = transformed_jacobians(problem.mesh.V, problem.mesh.F, problem.edit_used, system.J0.cpu().numpy())
+    return torch.as_tensor(J, dtype=torch.float64, device=system.device)
+
+
 def initial_state(problem: Problem, config: DeformConfig) -> _State:
-    """J_0 of the run (Table 1's FirstStage variants) and the stage it starts in."""
+    """J_0 of the run (Table 1's FirstStage variants, or the turned J_0) and the stage it starts in.
+
+    The turning inits change J_0 itself, so they start every stage combination ('transforms_poisson'
+    then meets the handles by the hard-constraint Poisson solve of 'poisson'); the Table 1 variants
+    replace the FirstStage, so ``stages='second'`` starts from the source's J_0 whatever they say.
+    """
     system, device = problem.system, problem.system.device
-    if config.init == "lh" or config.stages == "second":
+    if problem.edit_used.has_rotations and config.init not in TURNING_INITS:
+        warnings.warn(f"the edit's handle rotations are used only with init='transforms' or 'transforms_poisson' "
+                      f"(--init transforms); init={config.init!r} moves the handles by their targets alone", stacklevel=3)
+    if config.init == "transforms":
+        J_init = transforms_init(problem)
+    elif config.init == "transforms_poisson":
+        J = poisson_init(problem.mesh, problem.edit_used, system.G, system.M, J=transforms_init(problem).cpu().numpy())
+        J_init = torch.as_tensor(J, dtype=torch.float64, device=device)
+    elif config.init == "lh" or config.stages == "second":
         J_init = system.J0
     elif config.init == "poisson":
         J_init = torch.as_tensor(poisson_init(problem.mesh, problem.edit_used, system.G, system.M),
                                  dtype=torch.float64, device=device)
     else:
         J_init = torch.as_tensor(arap_init(problem.mesh, problem.edit_used, system.G), dtype=torch.float64, device=device)
-    first_stage = config.runs_first_stage and config.init == "lh"
-    return _State(J=J_init, stage=1 if first_stage else 2, iteration=0, optimizer=None)
+    return _State(J=J_init, stage=1 if config.optimises_first_stage else 2, iteration=0, optimizer=None)
 
 
 def optimise(run: _Run, state: _State, sds_term) -> None:

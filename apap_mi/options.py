@@ -2,8 +2,11 @@
 
 PRIORS = ("tiny", "sd", "none")
 """Image priors: the embedded DDPM, Stable Diffusion 2.1-base + LoRA, or none (L_h only)."""
-INITS = ("lh", "arap", "poisson")
-"""FirstStage variants of Table 1: optimise L_h, the ARAP result, a Poisson solve with hard handles."""
+INITS = ("lh", "arap", "poisson", "transforms", "transforms_poisson")
+"""FirstStage variants of Table 1 (optimise L_h, the ARAP result, a Poisson solve with hard handles), and
+the same two from the Jacobians turned by the handles' rotations (supplementary, complex 3D deformations)."""
+TURNING_INITS = ("transforms", "transforms_poisson")
+"""The inits that turn J_0 by the edit's handle rotations before anything else."""
 STAGES = ("both", "first", "second")
 """Which stages of Alg. 1 run: both, FirstStage only (L_h only), SecondStage only."""
 LOOKS = ("unlit", "shaded")

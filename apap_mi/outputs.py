@@ -25,7 +25,8 @@ if TYPE_CHECKING:
 
 OUTPUT_FILES = ("report.json", "deformed.obj", "deformed.mtl", "deformed_texture.png", "summary.png", "optim.gif", "loss.png")
 WHITE = (1.0, 1.0, 1.0)
-INIT_NAMES = {"arap": "ARAP init", "poisson": "Poisson init"}  # Table 1's FirstStage variants, as labels
+INIT_NAMES = {"arap": "ARAP init", "poisson": "Poisson init", "transforms": "transforms init",
+              "transforms_poisson": "transforms + Poisson init"}  # FirstStage variants, as labels
 
 
 def atomic_write_json(path: Path, data) -> None:
@@ -98,11 +99,19 @@ def method_name(config: "DeformConfig") -> str:
 
     'APAP' is Alg. 1 (FirstStage by L_h, then the SecondStage); 'L_h only' is the FirstStage alone
     (``stages='first'`` or prior 'none'). A Table 1 FirstStage variant is named in brackets, or
-    alone without the SecondStage; ``stages='second'`` starts from J_0 whatever ``init`` says.
+    alone without the SecondStage; ``stages='second'`` starts from J_0 whatever ``init`` says, except
+    the turning inits, which change J_0 itself ('transforms' then runs L_h as the FirstStage).
     """
-    init = "lh" if config.stages == "second" else config.init  # as deform() chooses J's start
+    from apap_mi.options import TURNING_INITS
+
+    turning = config.init in TURNING_INITS
+    init = "lh" if config.stages == "second" and not turning else config.init  # as deform() starts J
     if not config.runs_second_stage:
+        if init == "transforms":
+            return f"L_h only ({INIT_NAMES[init]})"
         return "L_h only" if init == "lh" else INIT_NAMES[init]
+    if config.stages == "second" and turning:
+        return f"APAP (SecondStage only, {INIT_NAMES[init]})"
     if config.stages == "second":
         return "APAP (SecondStage only)"
     return "APAP" if init == "lh" else f"APAP ({INIT_NAMES[init]})"

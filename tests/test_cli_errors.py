@@ -63,9 +63,24 @@ def _setup(d: Path) -> dict[str, Path]:
     files["same_anchor"] = _write(d / "same.txt", "24 1.0 1.0 0.0\n")
     files["twice"] = _write(d / "twice.txt", "24 1.0 1.3 0.0\n24 1.0 1.4 0.0\n")
     files["a_file"] = _write(d / "a_file.txt", "I am a file\n")
+    for name, fields in ROTATION_FIELDS.items():
+        data = json.loads(_edit())
+        data["handles"][0].update(fields)
+        files[name] = _write(d / f"{name}.json", json.dumps(data))
     (d / "not_a_run").mkdir()
     return files
 
+
+ROTATION_FIELDS = {
+    "rot_quaternion": {"rotation": [0, 0, 0.38, 0.92], "radius": 0.5},
+    "rot_degrees": {"rotation": [0, 0, 90], "radius": 0.5},
+    "rot_no_radius": {"rotation": [0, 0, 1.0]},
+    "rot_radius_0": {"rotation": [0, 0, 1.0], "radius": 0},
+    "rot_about_x": {"rotation": [1.0, 0, 0], "radius": 0.5},
+    "rot_far_pivot": {"rotation": [0, 0, 1.0], "radius": 0.5, "pivot": [5.0, 5.0, 0.0]},
+    "rot_radius_alone": {"radius": 0.5},
+}
+"""Bad rotation fields of the edit's handle (the grid is 2D, its file units the unit square)."""
 
 # (case id, argv with {name} placeholders for the files of _setup, extra environment, what stderr must name)
 CASES = [
@@ -86,6 +101,17 @@ CASES = [
     ("duplicate handle index", ["deform", "{mesh}", "--handles", "{twice}", "--anchors", "{anchors}", "--out", "{out}"],
      {}, r"listed twice"),
     ("no edit given", ["deform", "{mesh}", "--out", "{out}"], {}, r"--edit"),
+    ("rotation as a quaternion", ["deform", "{mesh}", "--edit", "{rot_quaternion}", "--init", "transforms", "--out", "{out}"],
+     {}, r"handles\[0\]: 'rotation' must be a list of three numbers \(axis-angle"),
+    ("rotation in degrees", ["deform", "{mesh}", "--edit", "{rot_degrees}", "--init", "transforms", "--out", "{out}"],
+     {}, r"'rotation' .* radians \(90° is 1\.5708\)"),
+    ("rotation without radius", ["deform", "{mesh}", "--edit", "{rot_no_radius}", "--out", "{out}"], {}, r"needs a 'radius'"),
+    ("radius 0", ["deform", "{mesh}", "--edit", "{rot_radius_0}", "--out", "{out}"], {}, r"'radius' must be a number > 0"),
+    ("2D rotation about x", ["deform", "{mesh}", "--edit", "{rot_about_x}", "--out", "{out}"], {}, r"2D .* about z only"),
+    ("pivot outside the mesh", ["deform", "{mesh}", "--edit", "{rot_far_pivot}", "--out", "{out}"], {}, r"'pivot' .* outside"),
+    ("radius without rotation", ["arap", "{mesh}", "--edit", "{rot_radius_alone}", "--out", "{out}"], {},
+     r"'radius' without 'rotation'"),
+    ("unknown init", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--init", "rotations"], {}, r"invalid choice"),
     ("negative iterations", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--iters-first", "-5"], {},
      r"--iters-first must be 0 or more"),
     ("resolution 0", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--resolution", "0"], {},

@@ -116,6 +116,38 @@ def test_saved_edit_is_what_deform_reads(mesh_file, tmp_path):
     np.testing.assert_allclose(reloaded.picks.handles[0].target, model.picks.handles[0].target, atol=1e-12)
 
 
+def test_handle_rotations_go_through_the_model_to_the_edit_json_and_back(mesh_file, tmp_path):
+    """A handle's rotation, pivot and radius: set (undoable), validated, saved in file units, loaded back."""
+    m = load_mesh(mesh_file)
+    model = EditModel(m)
+    model.click(H)
+    model.set_mode("anchor")
+    model.click(A)
+    pivot = m.V[40]
+    model.set_rotation(0, [0.0, 0.0, 0.7], radius=0.3, pivot=pivot)
+    h = model.picks.handles[0]
+    assert h.rotation == (0.0, 0.0, 0.7) and h.radius == 0.3 and np.allclose(h.pivot, pivot)
+    with pytest.raises(EditError, match="about z only"):  # the grid is 2D
+        model.set_rotation(0, [0.5, 0.0, 0.0], radius=0.3)
+    with pytest.raises(EditError, match="radius > 0"):
+        model.set_rotation(0, [0.0, 0.0, 0.5], radius=0.0)
+    assert model.picks.handles[0].rotation == (0.0, 0.0, 0.7)  # a refused change leaves the picks
+    data = json.loads(model.save(tmp_path / "edit.json").read_text())["handles"][0]
+    assert data["rotation"] == [0.0, 0.0, 0.7]
+    assert data["radius"] == pytest.approx(0.3 / m.normalization.scale)
+    assert np.allclose(data["pivot"], m.normalization.to_input(pivot))
+    edit = read_edit_json(tmp_path / "edit.json", m)
+    np.testing.assert_allclose(edit.handle_pivots, [pivot], atol=1e-12)
+    np.testing.assert_allclose(edit.handle_radii, [0.3], atol=1e-12)
+    back = EditModel(m, edit).picks.handles[0]
+    assert back.rotation == h.rotation and np.allclose(back.pivot, h.pivot) and back.radius == pytest.approx(0.3)
+    model.set_target(0, m.V[H] + [0.0, 0.1, 0.0])  # moving the target keeps the rotation
+    assert model.picks.handles[0].rotation == (0.0, 0.0, 0.7)
+    model.undo()
+    model.undo()
+    assert model.picks.handles[0].rotation == (0.0, 0.0, 0.0) and model.picks.handles[0].pivot is None
+
+
 def test_a_click_picks_the_nearest_corner_of_the_face_it_hits():
     m = grid_mesh(8)
     h = 1.0 / 8  # the grid's spacing (normalised units)

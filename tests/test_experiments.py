@@ -287,6 +287,20 @@ def test_bench_deform_quick(tmp_path):
     _regenerates("bench_deform", tmp_path, "bench_deform_quick", ["--frame-every", "0"], suffixes=(".md", ".json"))
 
 
+@pytest.mark.slow
+def test_complex_deform_plumbing(tmp_path):
+    """One case of the complex-deformation script with prior 'none' (every Alg. 1 row is L_h only), tiny pictures."""
+    assert script("complex_deform").main(["--prior", "none", "--cases", "neck", "--iters-first", "3", "--size", "32",
+                                          "--render-spp", "1", "--out", str(tmp_path), "--runs", str(tmp_path / "runs")]) == 0
+    data = json.loads((tmp_path / "complex_deform.json").read_text())
+    rows = {r["key"]: r for r in data["rows"]}
+    assert set(rows) >= {"source", "arap", "lh", "lh_transforms", "transforms_poisson_only", "apap_transforms_poisson"}
+    assert rows["transforms_poisson_only"]["handle_error"] < 1e-6  # the handles met by the hard-constraint solve
+    assert rows["transforms_poisson_only"]["chamfer_to_intended"] < rows["arap"]["chamfer_to_intended"]
+    assert (tmp_path / "complex_deform.png").is_file()
+    _regenerates("complex_deform", tmp_path, "complex_deform", suffixes=(".md", ".json"))
+
+
 STORED_TABLES = [  # (script, results stem, the flags of the command that wrote it, files written)
     ("table1_giqa", "table1_giqa", [], (".md", ".csv", ".json")),
     ("ablation_2d", "ablation_2d", [], (".md", ".csv", ".json")),

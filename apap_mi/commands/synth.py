@@ -25,7 +25,7 @@ from apap_mi.errors import UserError
 
 
 def add_parser(subparsers) -> None:
-    from apap_mi.synth import CATEGORIES
+    from apap_mi.synth import ARTICULATED_CATEGORIES, CATEGORIES
 
     p = subparsers.add_parser(
         "synth",
@@ -35,7 +35,8 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.add_argument("--categories", nargs="+", default=list(CATEGORIES), metavar="NAME",
-                   help=f"categories to build (default: all of {' '.join(CATEGORIES)})")
+                   help=f"categories to build (default: all of {' '.join(CATEGORIES)}; also the articulated "
+                        f"{' '.join(ARTICULATED_CATEGORIES)})")
     p.add_argument("--per-category", type=int, default=2, metavar="N", help="samples per category (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first sample; sample k uses seed + k (default 0)")
     p.add_argument("--dim", choices=("2d", "3d", "both"), default="both", help="which versions to write (default both)")
@@ -76,11 +77,11 @@ def run(args: argparse.Namespace) -> int:
 
     from apap_mi.progress import progress_bar
 
-    from apap_mi.synth import CATEGORIES, make_edits
+    from apap_mi.synth import ARTICULATED_CATEGORIES, CATEGORIES, make_edits
 
-    unknown = [c for c in args.categories if c not in CATEGORIES]
+    unknown = [c for c in args.categories if c not in CATEGORIES + ARTICULATED_CATEGORIES]
     if unknown:
-        raise UserError(f"unknown categories {unknown}; choose from {' '.join(CATEGORIES)}")
+        raise UserError(f"unknown categories {unknown}; choose from {' '.join(CATEGORIES + ARTICULATED_CATEGORIES)}")
     if args.per_category < 1:
         raise UserError("--per-category must be at least 1")
     dims = ("3d", "2d") if args.dim == "both" else (args.dim,)

@@ -1,7 +1,7 @@
 """The editor's state without any user interface: picks on one mesh, the click mode, the selection, undo.
 
-A pick is a vertex of the mesh: a handle (in K_h, with its target T_h) or an anchor (in K_a, kept where
-it is). Everything is in the mesh's normalised units; :meth:`EditModel.to_edit` gives the
+A pick is a vertex of the mesh: a handle (in K_h, with its target T_h, and optionally a rotation with
+its pivot and fade-out radius, as in the edit JSON) or an anchor (in K_a, kept where it is). Everything is in the mesh's normalised units; :meth:`EditModel.to_edit` gives the
 :class:`apap_mi.edit.Edit` that ``apap-mi deform`` runs, and :meth:`EditModel.save` writes the edit JSON
 that ``deform --edit`` reads (positions in the mesh file's units, snapped back to the same vertices).
 A click in the view is a ray; :func:`ray_pick` turns it into the vertex nearest the surface point hit.
@@ -27,10 +27,16 @@ UNDO_LIMIT = 200
 
 @dataclass(frozen=True)
 class Handle:
-    """A handle vertex and its target T_h (normalised units)."""
+    """A handle vertex and its target T_h (normalised units), and the rotation it may carry."""
 
     vertex: int
     target: tuple[float, float, float]
+    rotation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Axis-angle rotation (radians) carried to the faces around the handle (``--init transforms``)."""
+    pivot: tuple[float, float, float] | None = None
+    """Pivot of the rotation (normalised units); None: the handle vertex."""
+    radius: float = 0.0
+    """Geodesic fade-out width of the rotation beyond the pivot (normalised units); 0 without a rotation."""
 
 
 @dataclass(frozen=True)
@@ -108,12 +114,28 @@ class EditModel:
         handles = list(self.picks.handles)
         if not 0 <= k < len(handles):
             raise EditError(f"there is no handle {k + 1}: the edit has {len(handles)}")
-        handles[k] = Handle(handles[k].vertex, self._target(target))
+        handles[k] = dataclasses.replace(handles[k], target=self._target(target))
         picks = dataclasses.replace(self.picks, handles=tuple(handles))
         if record:
             self._change(picks)
         else:
             self.picks = picks
+
+    def set_rotation(self, k: int, rotation, radius: float, pivot=None) -> None:
+        """Give handle ``k`` a rotation (axis-angle (3,), radians) fading out over ``radius`` beyond ``pivot``.
+
+        ``pivot`` None: the handle vertex. A zero rotation (with radius 0) removes it. Checked as the
+        edit JSON is (:meth:`apap_mi.edit.Edit.validate`): a 2D mesh turns about z only.
+        """
+        handles = list(self.picks.handles)
+        if not 0 <= k < len(handles):
+            raise EditError(f"there is no handle {k + 1}: the edit has {len(handles)}")
+        omega = tuple(float(x) for x in np.asarray(rotation, dtype=np.float64).reshape(3))
+        pivot = None if pivot is None else tuple(float(x) for x in np.asarray(pivot, dtype=np.float64).reshape(3))
+        handles[k] = dataclasses.replace(handles[k], rotation=omega, pivot=pivot, radius=float(radius))
+        picks = dataclasses.replace(self.picks, handles=tuple(handles))
+        _edit_of(picks, self.mesh).validate(len(self.mesh.V), self.mesh.V)  # before it is recorded
+        self._change(picks)
 
     def set_region_radius(self, radius: float) -> None:
         radius = float(radius)
@@ -180,15 +202,7 @@ class EditModel:
 
     def to_edit(self) -> Edit:
         """The :class:`Edit` of the picks, validated (an edit ``deform`` can run; the message says what is missing)."""
-        p = self.picks
-        edit = Edit(
-            handle_ids=np.array([h.vertex for h in p.handles], dtype=np.int64),
-            handle_targets=np.array([h.target for h in p.handles], dtype=np.float64).reshape(-1, 3),
-            anchor_ids=np.array(p.anchors, dtype=np.int64),
-            anchor_targets=self.mesh.V[list(p.anchors)].reshape(-1, 3),
-            region_radius=p.region_radius,
-        )
-        return edit.validate(len(self.mesh.V))
+        return _edit_of(self.picks, self.mesh).validate(len(self.mesh.V), self.mesh.V)
 
     def to_json(self) -> dict:
         """The edit JSON (mesh file units), as :meth:`save` writes it."""
@@ -218,10 +232,32 @@ class EditModel:
         return (float(t[0]), float(t[1]), float(t[2]))
 
 
+def _edit_of(p: Picks, mesh: Mesh) -> Edit:
+    """The :class:`Edit` of picks on ``mesh`` (not validated)."""
+    return Edit(
+        handle_ids=np.array([h.vertex for h in p.handles], dtype=np.int64),
+        handle_targets=np.array([h.target for h in p.handles], dtype=np.float64).reshape(-1, 3),
+        anchor_ids=np.array(p.anchors, dtype=np.int64),
+        anchor_targets=mesh.V[list(p.anchors)].reshape(-1, 3),
+        region_radius=p.region_radius,
+        handle_rotations=np.array([h.rotation for h in p.handles], dtype=np.float64).reshape(-1, 3),
+        handle_pivots=np.array([h.pivot if h.pivot is not None else (np.nan,) * 3 for h in p.handles],
+                               dtype=np.float64).reshape(-1, 3),
+        handle_radii=np.array([h.radius for h in p.handles], dtype=np.float64),
+    )
+
+
+def _floats(x) -> tuple[float, ...]:
+    return tuple(float(v) for v in x)
+
+
 def picks_from_edit(edit: Edit, mesh: Mesh) -> Picks:
     """The :class:`Picks` of an edit on ``mesh`` (its anchors stay at their vertices)."""
-    edit.validate(len(mesh.V))
-    handles = tuple(Handle(int(i), tuple(float(x) for x in t)) for i, t in zip(edit.handle_ids, edit.handle_targets))
+    edit.validate(len(mesh.V), mesh.V)
+    handles = tuple(
+        Handle(int(i), _floats(t), rotation=_floats(r), pivot=None if np.isnan(p).any() else _floats(p), radius=float(rad))
+        for i, t, r, p, rad in zip(edit.handle_ids, edit.handle_targets, edit.handle_rotations, edit.handle_pivots,
+                                   edit.handle_radii))
     moved = np.linalg.norm(edit.anchor_targets - mesh.V[edit.anchor_ids], axis=1) if len(edit.anchor_ids) else []
     if np.any(np.asarray(moved) > 1e-9):
         raise EditError("the edit moves an anchor away from its vertex; the editor keeps anchors where they are "

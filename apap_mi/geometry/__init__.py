@@ -11,6 +11,7 @@ _WHERE = {
                     "mesh"),
     **dict.fromkeys(["flatten_jacobians", "grad", "jacobians", "laplacian", "mass"], "operators"),
     **dict.fromkeys(["PoissonSystem", "check_anchored_components"], "poisson"),
+    **dict.fromkeys(["HeatGeodesics", "heat_geodesic_distance"], "geodesic"),
 }
 
 __all__ = list(_WHERE)

@@ -46,6 +46,32 @@ def as_dict(params) -> dict[str, float | int]:
 
 
 @dataclass(frozen=True)
+class Turn:
+    """An edit that turns the moving parts: the handle's rotation, pivot and fade-out width.
+
+    The rotation is ``axis(θ) * (θ'[param] - θ[param])`` (the parameter an angle in radians). For a
+    joint (a leg at its hip) the pivot is the root of the part that turns (on the leg's axis, where
+    the leg meets the body: the fade of :mod:`apap_mi.transforms` starts at the surface nearest the
+    pivot) and ``radius`` about a limb's width; for a bend (a tail curling) the pivot is the handle
+    point itself and ``radius`` the length of the part that bends.
+
+    Attributes:
+        axis: θ -> (3,) unit rotation axis (metres frame, +y up).
+        pivot: θ -> (3,) metres: where the turn starts to fade.
+        radius: θ -> metres: geodesic width over which the rotation fades out beyond the pivot.
+    """
+
+    axis: Callable[[object], np.ndarray]
+    pivot: Callable[[object], np.ndarray]
+    radius: Callable[[object], float]
+
+    def rotation(self, params, edited, name: str) -> np.ndarray:
+        """(3,) axis-angle of the change θ -> θ' of parameter ``name``."""
+        a = np.asarray(self.axis(params), dtype=np.float64)
+        return a / np.linalg.norm(a) * (getattr(edited, name) - getattr(params, name))
+
+
+@dataclass(frozen=True)
 class EditSpec:
     """A meaningful one-parameter change and where it acts.
 
@@ -53,10 +79,14 @@ class EditSpec:
         param: the field of θ that changes.
         up_name / down_name: the edit's name when the parameter grows / shrinks ("taller" / "shorter").
         handle: θ -> (3,) a semantic point on the moving part (metres), e.g. a corner of the table top.
-        anchor: θ -> (3,) a semantic point the edit leaves in place (metres), e.g. the bottom of a foot.
-            The intended shape build(θ') is translated so that anchor(θ') lands on anchor(θ).
+        anchor: θ -> (3,) a semantic point the edit leaves in place (metres), e.g. the bottom of a foot,
+            or (A, 3) several (the feet that stay on the floor). The intended shape build(θ') is
+            translated so that the first anchor(θ') lands on anchor(θ).
         moving_parts: names of the parts the handle may lie on.
         factor: relative change: θ'[param] = θ[param] * factor, or / factor if that leaves the range.
+        step: an absolute change instead (an angle): θ'[param] = θ[param] + step, or - step (at most down
+            to the range's end) if that leaves the range.
+        turn: for an articulation or a bend, the rotation the handle carries (:class:`Turn`).
     """
 
     param: str
@@ -66,6 +96,8 @@ class EditSpec:
     anchor: Callable[[object], np.ndarray]
     moving_parts: tuple[str, ...]
     factor: float = 1.3
+    step: float | None = None
+    turn: Turn | None = None
 
 
 @dataclass(frozen=True)
@@ -142,7 +174,8 @@ class Family:
         return Mesh(V=frame.to_unit(V), F=F, colors=colors, name=self.name, object_name=self.object_name)
 
     def edits(self, params) -> list[tuple[str, object]]:
-        """[(name, θ')] for each edit spec: the parameter scaled by ``factor`` up, or down if up leaves its range."""
+        """[(name, θ')] for each edit spec: the parameter scaled by ``factor`` (or moved by ``step``) up, or
+        down if up leaves its range."""
         return [(name, edited) for name, edited, _ in self.edits_with_specs(params)]
 
     def edits_with_specs(self, params) -> list[tuple[str, object, EditSpec]]:
@@ -152,10 +185,14 @@ class Family:
         for spec in self.edit_specs:
             v = getattr(params, spec.param)
             lo, hi = r[spec.param]
-            if v * spec.factor <= hi:
-                name, new = spec.up_name, v * spec.factor
+            if spec.step is not None:
+                up, down = v + spec.step, v - spec.step
             else:
-                name, new = spec.down_name, max(v / spec.factor, lo)
+                up, down = v * spec.factor, v / spec.factor
+            if up <= hi:
+                name, new = spec.up_name, up
+            else:
+                name, new = spec.down_name, max(down, lo)
             out.append((name, dataclasses.replace(params, **{spec.param: new}), spec))
         return out
 

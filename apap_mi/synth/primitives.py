@@ -77,6 +77,22 @@ def bar(p0, p1, r: float) -> m3.Manifold:
     return c.transform(M.tolist())
 
 
+def ellipsoid(center, radii, axes=None) -> m3.Manifold:
+    """Ellipsoid with semi-axes ``radii`` (3,) along the columns of ``axes`` (3, 3) (default x, y, z).
+
+    Equal radii give a sphere. ``axes`` must be orthonormal (a rotation's columns).
+    """
+    radii = np.asarray(radii, dtype=np.float64)
+    if radii.shape != (3,) or np.any(radii <= 0):
+        raise ValueError(f"ellipsoid needs three positive radii, got {radii}")
+    axes = np.eye(3) if axes is None else np.asarray(axes, dtype=np.float64)
+    if not np.allclose(axes.T @ axes, np.eye(3), atol=1e-9):
+        raise ValueError("ellipsoid axes must be orthonormal")
+    s = m3.Manifold.sphere(1.0, CIRCULAR_SEGMENTS)
+    M = np.column_stack([axes * radii, np.asarray(center, dtype=np.float64)])  # (3, 4) affine
+    return s.transform(M.tolist())
+
+
 def revolve(profile: np.ndarray) -> m3.Manifold:
     """Solid of revolution about the y axis from a closed profile ``(N, 2)`` of (radius, height) points.
 
