@@ -119,3 +119,17 @@ def test_combined_edit_has_a_handle_per_edit_and_drops_the_anchor_it_moves():
     assert e.params_edited.front_swing != e.params.front_swing and e.params_edited.tail_curl != e.params.tail_curl
     assert set(e.moving_parts) == {"front_leg", "tail"}
     assert e.to_edit().validate(len(e.source.V), e.source.V).rotating.tolist() == [True, True]
+
+
+@pytest.mark.slow
+def test_a_turn_about_z_has_a_side_view():
+    from apap_mi.synth import make_edit
+
+    e = make_edit(SMALL, SEED, "leg_forward", dim="2d")
+    S = e.source
+    assert S.is_planar and e.dim == "2d"
+    assert e.handle_rotations.tolist() == [[0.0, 0.0, pytest.approx(0.6)]]
+    assert e.handle_pivots[0, 2] == 0.0 and e.handle_radii[0] > 0
+    assert e.to_edit().validate(len(S.V), S.V).rotating.tolist() == [True]
+    with pytest.raises(ValueError, match="out of the side view's plane"):
+        make_edit(SMALL, SEED, "head_left", dim="2d")
