@@ -311,6 +311,7 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
                                              "ours_tmax_0.5_lr2_3e-4", "lh_only", "arap"], (".md", ".csv", ".json")),
     ("fig3d_compare", "fig3d_compare", [], (".md", ".json")),
     ("bench_deform", "bench_deform", [], (".md", ".json")),
+    ("complex_deform", "complex_deform", [], (".md", ".json")),
 ]
 
 

@@ -1,7 +1,8 @@
 """The editor's state without any user interface: picks on one mesh, the click mode, the selection, undo.
 
 A pick is a vertex of the mesh: a handle (in K_h, with its target T_h, and optionally a rotation with
-its pivot and fade-out radius, as in the edit JSON) or an anchor (in K_a, kept where it is). Everything is in the mesh's normalised units; :meth:`EditModel.to_edit` gives the
+its pivot and fade-out radius, as in the edit JSON) or an anchor (in K_a, kept where it is).
+Everything is in the mesh's normalised units; :meth:`EditModel.to_edit` gives the
 :class:`apap_mi.edit.Edit` that ``apap-mi deform`` runs, and :meth:`EditModel.save` writes the edit JSON
 that ``deform --edit`` reads (positions in the mesh file's units, snapped back to the same vertices).
 A click in the view is a ray; :func:`ray_pick` turns it into the vertex nearest the surface point hit.
