@@ -109,7 +109,10 @@ class DeformConfig:
     the mesh may bend out of its plane; None -> from the preset."""
     init: str = "lh"
     """FirstStage variant (Table 1): 'lh' (optimise L_h), 'arap' (ARAP result) or 'poisson'
-    (Poisson solve with the handles as hard constraints)."""
+    (Poisson solve with the handles as hard constraints); or, for an edit whose handles carry rotations,
+    'transforms' (J_0 turned by them, carried to the faces by geodesic weights: supplementary, complex
+    3D deformations; apap_mi.transforms; then L_h and the SecondStage from there) or
+    'transforms_poisson' (the turned J_0, then the 'poisson' solve from it, then the SecondStage)."""
     stages: str = "both"
     """'both' (Alg. 1), 'first' (L_h only) or 'second' (SecondStage from J_0)."""
     lora: bool = True
@@ -237,6 +240,12 @@ class DeformConfig:
         return self.stages in ("both", "first") or self.prior == "none"
 
     @property
+    def optimises_first_stage(self) -> bool:
+        """The run makes the FirstStage's M iterations of L_h: init 'lh' or 'transforms' (the other
+        variants replace the FirstStage by their result)."""
+        return self.runs_first_stage and self.init in ("lh", "transforms")
+
+    @property
     def adapts(self) -> bool:
         """The prior gets an instance adapter (trained, cached or loaded from ``lora_dir``)."""
         return self.runs_second_stage and self.lora
@@ -262,7 +271,7 @@ def prepare_edit(mesh: Mesh, edit: Edit, config: DeformConfig) -> Edit:
     the released code: nothing grows) meets an edit; ARAP uses it too, so both methods see the same
     constraints. ``region_radius`` 0 leaves the edit exactly as listed.
     """
-    edit.validate(len(mesh.V))
+    edit.validate(len(mesh.V), mesh.V)
     edit = dataclasses.replace(edit, region_radius=config.region_radius)
     return edit.with_regions(mesh.V, handles=bool(config.region_handles), anchors=bool(config.region_anchors))
 
