@@ -29,7 +29,7 @@ from apap_mi.edit import Edit
 from apap_mi.errors import UserError
 from apap_mi.geometry.mesh import Mesh, drop_small_components
 from apap_mi.geometry.operators import flatten_jacobians, jacobians
-from apap_mi.geometry.poisson import PoissonSystem
+from apap_mi.geometry.poisson import PoissonSystem, RestrictedSolve
 from apap_mi.metrics import handle_error
 from apap_mi.options import TURNING_INITS
 
@@ -71,9 +71,12 @@ class Result:
 # Losses and solves
 
 
-def handle_loss(V: torch.Tensor, handle_ids: torch.Tensor, T_h: torch.Tensor) -> torch.Tensor:
-    """L_h = mean over handle vertices of ||K_h V - T_h||^2 (Eqn. 5, official normalisation)."""
-    return ((V[handle_ids] - T_h) ** 2).sum(dim=-1).mean()
+def handle_loss(V: torch.Tensor, handle_ids: torch.Tensor | None, T_h: torch.Tensor) -> torch.Tensor:
+    """L_h = mean over handle vertices of ||K_h V - T_h||^2 (Eqn. 5, official normalisation).
+
+    ``handle_ids`` None: ``V`` holds the handles' rows only (K_h V, in T_h's order)."""
+    V_h = V if handle_ids is None else V[handle_ids]
+    return ((V_h - T_h) ** 2).sum(dim=-1).mean()
 
 
 def poisson_init(mesh: Mesh, edit: Edit, G=None, M=None, J=None) -> np.ndarray:
@@ -222,6 +225,9 @@ class Problem:
     """(H, 3) handle targets."""
     T_a: torch.Tensor
     """(A, 3) anchor targets, in the order of ``system.anchor_ids``."""
+    handle_solve: RestrictedSolve | None = None
+    """K_h V* without a full solve (:meth:`PoissonSystem.restricted`), for the FirstStage, whose loss
+    reads nothing else; None where it would not fit in memory (then the full solve)."""
 
 
 @dataclass
@@ -250,7 +256,8 @@ def build_problem(mesh: Mesh, edit: Edit, config: DeformConfig) -> Problem:
     as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float64, device=device)  # noqa: E731
     return Problem(mesh=mesh, edit=edit, edit_used=used, system=system,
                    handle_ids=torch.as_tensor(used.handle_ids, device=device),
-                   T_h=as_tensor(used.handle_targets), T_a=as_tensor(used.anchor_targets))
+                   T_h=as_tensor(used.handle_targets), T_a=as_tensor(used.anchor_targets),
+                   handle_solve=system.restricted(used.handle_ids))
 
 
 def _run_stage(run: _Run, stage: int, iterations: int, state: _State, sds_term) -> None:
@@ -260,7 +267,8 @@ def _run_stage(run: _Run, stage: int, iterations: int, state: _State, sds_term) 
     config = run.config
     J = state.J.detach().clone().requires_grad_(True)
     lr = config.lr_second if stage == 2 and config.lr_second is not None else config.lr
-    opt = torch.optim.Adam([J], lr=lr)
+    # fused: one kernel per step instead of a dozen passes over J (the same update to float rounding)
+    opt = torch.optim.Adam([J], lr=lr, fused=J.device.type in ("cpu", "cuda"))
     if state.optimizer is not None and state.stage == stage and state.iteration > 0:
         opt.load_state_dict(state.optimizer)
     start = state.iteration if state.stage == stage else 0
@@ -279,13 +287,15 @@ def _run_stage(run: _Run, stage: int, iterations: int, state: _State, sds_term) 
 
     try:
         for it in bar:
-            V, l_h, l_sds = _iteration(run, stage, it, J, opt, sds_term, timer)
+            frame = run.frame_hook is not None and config.frame_every and (it + 1) % config.frame_every == 0
+            V, l_h, l_sds = _iteration(run, stage, it, J, opt, sds_term, timer,
+                                       need_V=bool(frame) or run.on_iteration is not None)
             done = it + 1
             state.history["stage"].append(stage)
             state.history["L_h"].append(l_h)
             state.history["L_sds"].append(l_sds)
             bar.set_postfix(L_h=f"{l_h:.2e}", SDS=f"{l_sds:.2e}", refresh=False)
-            if run.frame_hook is not None and config.frame_every and done % config.frame_every == 0:
+            if frame:
                 run.frame_hook(stage, done, V.detach())
             if run.checkpoint is not None and config.checkpoint_every and done % config.checkpoint_every == 0:
                 snapshot(done)
@@ -307,19 +317,30 @@ def _resumed_timer(state: _State, stage: int) -> tuple["_Timer", float]:
     return timer, time.perf_counter() - saved.get("total", 0.0)
 
 
-def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, timer) -> tuple[torch.Tensor, float, float]:
-    """One Adam step of w_h L_h + w_sds L_SDS on J; returns (V before the step, L_h, L_SDS)."""
+def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, timer,
+               need_V: bool = True) -> tuple[torch.Tensor | None, float, float]:
+    """One Adam step of w_h L_h + w_sds L_SDS on J; returns (V before the step, L_h, L_SDS).
+
+    Without L_SDS only K_h V is solved for (``problem.handle_solve``); V is then solved (no graph)
+    only where ``need_V`` asks for it, else returned as None."""
     p, config = run.problem, run.config
     gen = _iteration_generator(config.seed, stage, it)
     with timer("solve"):
-        V = p.system.solve(J, p.T_a)
-        L_h = handle_loss(V, p.handle_ids, p.T_h)
-    L_sds = sds_term(V, it, gen, timer) if sds_term is not None else torch.zeros((), dtype=V.dtype)
+        if sds_term is None and p.handle_solve is not None:
+            V = None
+            L_h = handle_loss(p.handle_solve.solve(J, p.T_a), None, p.T_h)
+        else:
+            V = p.system.solve(J, p.T_a)
+            L_h = handle_loss(V, p.handle_ids, p.T_h)
+    L_sds = sds_term(V, it, gen, timer) if sds_term is not None else torch.zeros((), dtype=L_h.dtype)
     loss = config.w_h * L_h + config.w_sds * L_sds
     opt.zero_grad(set_to_none=True)
     with timer("backward"):
         loss.backward()
     _check_finite(it, stage, {"L_h": L_h, "L_sds": L_sds}, J, run.checkpoint)
+    if V is None and need_V:
+        with timer("solve"), torch.no_grad():
+            V = p.system.solve(J, p.T_a)
     with timer("step"):
         if stage == 2 and run.smoother is not None:
             J.grad = run.smoother(J.grad)

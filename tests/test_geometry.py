@@ -125,6 +125,40 @@ def test_gradcheck_planar():
     assert torch.autograd.gradcheck(lambda J, T: system.solve(J, T), (J, T))
 
 
+@pytest.mark.parametrize("make, anchors", [(lambda: sphere_mesh(1), [0, 4]), (lambda: grid_mesh(5, jitter=0.2), [0])])
+def test_restricted_solve_is_the_full_solve_at_its_rows(make, anchors):
+    """V*[K] from W = R^T A^{-1} K^T equals rows K of the full solve, and so do its gradients (in J and
+    T_a, against autograd through the full solve and against finite differences)."""
+    m = make()
+    system = PoissonSystem(m.V, m.F, anchors, anchor_weight=1.3)
+    ids = np.array([len(m.V) - 1, 7, 3])
+    rs = system.restricted(ids)
+    g = torch.Generator().manual_seed(0)
+    J = (system.J0 + 0.05 * torch.randn(system.J0.shape, dtype=torch.float64, generator=g)).requires_grad_(True)
+    T = (system.anchor_positions + 0.01).requires_grad_(True)
+    W = torch.randn(len(ids), 3, dtype=torch.float64, generator=g)
+    full = system.solve(J, T)[torch.as_tensor(ids)]
+    part = rs.solve(J, T)
+    assert torch.abs(part - full).max() < 1e-12
+    gJ_full, gT_full = torch.autograd.grad((full * W).sum(), (J, T))
+    gJ, gT = torch.autograd.grad((part * W).sum(), (J, T))
+    assert torch.abs(gJ - gJ_full).max() < 1e-12 and torch.abs(gT - gT_full).max() < 1e-12
+    assert torch.abs(gJ).max() > 1e-3  # not vacuous
+    assert torch.autograd.gradcheck(lambda J, T: rs.solve(J, T), (J, T))
+    # negative control: other rows are not these
+    other = system.solve(J, T)[torch.as_tensor((ids + 1) % len(m.V))]
+    assert torch.abs(part - other).max() > 1e-3
+
+
+def test_restricted_solve_refuses_what_would_not_fit():
+    m = sphere_mesh(1)
+    system = PoissonSystem(m.V, m.F, [0])
+    assert system.restricted([1, 2], max_bytes=3 * len(m.F) * 2 * 8) is not None
+    assert system.restricted([1, 2], max_bytes=3 * len(m.F) * 2 * 8 - 1) is None
+    with pytest.raises(ValueError, match="vertex indices"):
+        system.restricted([len(m.V)])
+
+
 def test_scipy_fallback_agrees():
     m = sphere_mesh(1)
     a = PoissonSystem(m.V, m.F, [0], backend="cholespy")

@@ -79,7 +79,10 @@ def test_first_stage_equals_a_plain_adam_loop_on_L_h():
     from apap_mi.geometry import PoissonSystem
 
     m = sphere_mesh(1)
-    e = Edit([3], m.V[[3]] + [0.0, 0.1, 0.0], [20], m.V[[20]], region_radius=0.0)
+    # A target off every axis: where a move along one axis leaves entries of dL_h/dJ zero but for
+    # float rounding, Adam's normalised step turns that rounding into steps of up to lr, and two
+    # equal-valued evaluation orders (the run's K_h V* = W^T vec(J), the full solve here) part ways.
+    e = Edit([3], m.V[[3]] + [0.03, 0.1, -0.05], [20], m.V[[20]], region_radius=0.0)
     r = deform(m, e, DeformConfig(prior="none", stages="first", iters_first=25, region_anchors=False), progress=False)
     system = PoissonSystem(m.V, m.F, [20])
     J = system.J0.clone().requires_grad_(True)

@@ -50,6 +50,9 @@ def add_parser(sub) -> None:
     g.add_argument("--checkpoint-every", type=int, default=t.checkpoint_every,
                    help=f"steps between checkpoints, evaluations and pictures (default {t.checkpoint_every})")
     g.add_argument("--seed", type=int, default=t.seed, help="seed of initialisation and batches")
+    g.add_argument("--keep-every", type=int, default=0, metavar="K",
+                   help="also keep the EMA weights of every K-th step as DIR/steps/STEP/ (the layout --model "
+                   "loads; for training-compute curves); K must be a multiple of --checkpoint-every (default 0: off)")
 
     g = p.add_argument_group("model")
     g.add_argument("--image-size", type=int, default=m.image_size, help=f"working resolution (default {m.image_size})")
@@ -120,6 +123,20 @@ def _load_or_render(args, image_size: int):
     return sets[0], sets[1], settings
 
 
+def keep_weights(out: Path, step: int, model_cfg, ema, data_info: dict) -> Path:
+    """The EMA weights of ``step`` as ``out/steps/STEP/`` (what ``TinyPrior(directory)`` and ``--model`` load)."""
+    import json
+
+    from apap_mi.prior.tiny import save_tiny
+
+    log = out / "log.jsonl"
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.is_file() else []
+    record = next((r for r in reversed(records) if r.get("step") == step), {})
+    directory = out / "steps" / f"{step:06d}"
+    save_tiny(directory, model_cfg, ema, extra={**record, "data": data_info})
+    return directory
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
     from PIL import Image
@@ -129,6 +146,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads < 1:
         raise UserError("--threads must be >= 1")
+    if args.keep_every < 0 or (args.keep_every and args.keep_every % args.checkpoint_every):
+        raise UserError(f"--keep-every {args.keep_every} must be 0 or a multiple of --checkpoint-every "
+                        f"{args.checkpoint_every} (weights are kept at checkpoints)")
     torch.set_num_threads(args.threads)
     train_set, heldout, data_info = _load_or_render(args, args.image_size)
     model_cfg = TinyPriorConfig(
@@ -144,6 +164,8 @@ def run(args: argparse.Namespace) -> int:
         labels = [c for c in range(model_cfg.null_class + 1) for _ in range(per_class)]
         x = ddim_sample(ema, model_cfg, labels, steps=20, guidance_scale=TinySDSConfig().guidance_scale, generator=torch.Generator().manual_seed(0))
         Image.fromarray(image_grid(x, nrow=per_class, scale=2)).save(args.out / "samples.png")
+        if args.keep_every and step % args.keep_every == 0:
+            keep_weights(args.out, step, model_cfg, ema, data_info)
 
     print(f"[apap-mi] {len(train_set)} training images, {0 if heldout is None else len(heldout)} held out, "
           f"{len(model_cfg.categories)} categories at {model_cfg.image_size}px")

@@ -215,6 +215,74 @@ class PoissonSystem:
         anchor_targets = anchor_targets.to(device=J.device, dtype=torch.float64)
         return _Solve.apply(J, anchor_targets, self)
 
+    def restricted(self, ids, max_bytes: int = 2**29) -> RestrictedSolve | None:
+        """A :class:`RestrictedSolve` for the vertices ``ids``, or None where its W (3F x k float64)
+        would take more than ``max_bytes`` (many ids on a large mesh: use :meth:`solve`)."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        if len(ids) == 0 or ids.min() < 0 or ids.max() >= len(self.V0):
+            raise ValueError(f"ids must be a non-empty list of vertex indices in [0, {len(self.V0)})")
+        if 3 * len(self.F) * len(ids) * 8 > max_bytes:
+            return None
+        return RestrictedSolve(self, ids)
+
+
+class _RestrictedSolve(torch.autograd.Function):
+    """V*[ids] = W^T vec(J) + lambda Z_a^T T_a with W = R^T Z and Z = A^{-1} K^T solved once (see
+    :class:`RestrictedSolve`); backward is two dense products, no triangular solve."""
+
+    @staticmethod
+    def forward(ctx, J, T_a, rs: "RestrictedSolve"):
+        ctx.rs = rs
+        s = rs.system
+        if s.planar:
+            J = J * s._planar_mask
+        j = flatten_jacobians(J)  # (3F, 3) in G's row order
+        return rs._W.T @ j + rs._lam_Za.T @ T_a
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        rs: RestrictedSolve = ctx.rs
+        s = rs.system
+        grad_J = grad_T = None
+        if ctx.needs_input_grad[0]:
+            grad_J = (rs._W @ grad_out).reshape(-1, 3, 3).swapaxes(1, 2)  # (3F, 3) -> J's layout
+            if s.planar:
+                grad_J = grad_J * s._planar_mask
+        if ctx.needs_input_grad[1]:
+            grad_T = rs._lam_Za @ grad_out
+        return grad_J, grad_T, None
+
+
+class RestrictedSolve:
+    """V* of Eqn. 4 at a few vertices only, for losses that read nothing else (L_h of the FirstStage).
+
+    V*[K] = K A^{-1} (R vec(J) + lambda K_a^T T_a) = W^T vec(J) + lambda Z_a^T T_a, where
+    Z = A^{-1} K^T (V x k) takes one solve with k right-hand sides, once, W = R^T Z (3F x k) and
+    Z_a = Z[K_a]. Each call and each backward pass is then a dense product with W, where a full
+    solve is a triangular solve pair with the factor of A: the same values (to float rounding) at a
+    fraction of the cost on large meshes. Build it with :meth:`PoissonSystem.restricted`.
+    """
+
+    def __init__(self, system: "PoissonSystem", ids: np.ndarray):
+        self.system = system
+        self.ids = np.asarray(ids, dtype=np.int64)
+        K = np.zeros((len(system.V0), len(self.ids)))
+        K[self.ids, np.arange(len(self.ids))] = 1.0
+        Z = system._factor.solve(K)  # A symmetric: A^{-1} K^T, column by column
+        as_tensor = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float64, device=system.device)  # noqa: E731
+        self._W = as_tensor(system._apply_rhs_transpose(Z))  # (3F, k)
+        self._lam_Za = as_tensor(system.anchor_weight * Z[system.anchor_ids])  # (A, k)
+
+    def solve(self, J: torch.Tensor, anchor_targets: torch.Tensor | None = None) -> torch.Tensor:
+        """(k, 3) float64: rows ``ids`` of :meth:`PoissonSystem.solve`'s result, differentiable alike."""
+        s = self.system
+        if J.shape != (len(s.F), 3, 3):
+            raise ValueError(f"J must have shape ({len(s.F)}, 3, 3), got {tuple(J.shape)}")
+        if anchor_targets is None:
+            anchor_targets = s.anchor_positions
+        J = J.to(device=self._W.device, dtype=torch.float64)
+        return _RestrictedSolve.apply(J, anchor_targets.to(device=J.device, dtype=torch.float64), self)
+
 
 def check_anchored_components(F: np.ndarray, n_vertices: int, anchor_ids: np.ndarray) -> None:
     """Raise a :class:`MeshError` naming every connected component that has no anchor.
