@@ -609,6 +609,7 @@ def optimise(run: _Run, state: _State, sds_term) -> None:
         _run_stage(run, 1, run.config.iters_first, state, None)
         state.stage, state.iteration, state.optimizer = 2, 0, None
     if sds_term is not None and state.stage == 2:
+        run.problem.system.switch_to_fast_solves()  # two full solves per iteration from here on
         if state.J_first is None:
             state.J_first = state.J.detach().clone()
         _run_stage(run, 2, run.config.iters_second, state, sds_term)

@@ -159,12 +159,30 @@ def test_restricted_solve_refuses_what_would_not_fit():
         system.restricted([len(m.V)])
 
 
-def test_scipy_fallback_agrees():
+@pytest.mark.parametrize("backend", ["scipy", "cholmod"])
+def test_factor_backends_agree(backend):
     m = sphere_mesh(1)
     a = PoissonSystem(m.V, m.F, [0], backend="cholespy")
-    b = PoissonSystem(m.V, m.F, [0], backend="scipy")
-    J = a.J0 * 1.1
+    b = PoissonSystem(m.V, m.F, [0], backend=backend)
+    assert b.backend == backend
+    J = a.J0 * 1.1 + 0.01 * torch.randn(a.J0.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     assert torch.allclose(a.solve(J), b.solve(J), atol=1e-10)
+
+
+def test_auto_factorises_with_cholmod_and_switches_to_cholespy_for_many_solves():
+    m = sphere_mesh(1)
+    s = PoissonSystem(m.V, m.F, [0])
+    assert s.backend == "cholmod"
+    J = s.J0 * 1.1 + 0.01 * torch.randn(s.J0.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    before = s.solve(J)
+    s.switch_to_fast_solves()
+    assert s.backend == "cholespy"
+    assert torch.allclose(s.solve(J), before, atol=1e-10)
+    named = PoissonSystem(m.V, m.F, [0], backend="cholmod")
+    named.switch_to_fast_solves()  # a named backend is kept
+    assert named.backend == "cholmod"
+    with pytest.raises(ValueError, match="backend must be one of"):
+        PoissonSystem(m.V, m.F, [0], backend="lu")
 
 
 @pytest.mark.parametrize("release", [True, False], ids=["released", "negative-control"])
@@ -182,7 +200,7 @@ def test_script_exits_without_leak_reports(tmp_path, release):
         "from apap_mi.geometry import poisson\n"
         f"if not {release}:\n    atexit.unregister(poisson._release_native_factors)\n"
         "V0 = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]\n"
-        "s = PoissonSystem(torch.tensor(V0, dtype=torch.float64).numpy(), [[0, 1, 2], [0, 2, 3]], [0, 1])\n"
+        "s = PoissonSystem(torch.tensor(V0, dtype=torch.float64).numpy(), [[0, 1, 2], [0, 2, 3]], [0, 1], backend='cholespy')\n"
         "J = s.J0.clone().requires_grad_(True)\n"
         "V = s.solve(J)\n"
         "assert poisson._CholespyFactor._live, 'the test needs the cholespy factor'\n"

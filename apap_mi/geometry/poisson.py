@@ -63,20 +63,62 @@ class _CholespyFactor:
         return x
 
 
+class _CholmodFactor:
+    """CHOLMOD's Cholesky factor through cvxopt (its supernodal factorisation where the fill is large).
+
+    Measured on the 164k-vertex ellipsoid of ``experiments/bench_scale.py`` (2 cores): it factorises A
+    in about 4 s where cholespy takes 23 s, but solves 3 right-hand sides in 0.35 s where cholespy
+    takes 0.15 s. So it is the factor of runs that solve little (the FirstStage solves only K_h V*,
+    :class:`RestrictedSolve`), and :meth:`PoissonSystem.switch_to_fast_solves` trades it for
+    cholespy's before many solves. Only the lower triangle of A is read.
+    """
+
+    def __init__(self, A: sp.spmatrix):
+        import cvxopt
+        from cvxopt import cholmod
+
+        A = sp.tril(A).tocoo()
+        self._A = cvxopt.spmatrix(A.data.astype(np.float64), A.row.astype(np.int64), A.col.astype(np.int64), A.shape)
+        self._factor = cholmod.symbolic(self._A)
+        cholmod.numeric(self._A, self._factor)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        import cvxopt
+        from cvxopt import cholmod
+
+        b = np.asarray(b, dtype=np.float64)
+        x = cvxopt.matrix(np.asfortranarray(b.reshape(len(b), -1)))
+        cholmod.solve(self._factor, x)
+        return np.asarray(x).reshape(b.shape)
+
+
 @atexit.register
 def _release_native_factors() -> None:
     for factor in list(_CholespyFactor._live):
         factor._solver = None
 
 
-def _factorize(A: sp.spmatrix, backend: str):
-    if backend in ("auto", "cholespy"):
+FACTOR_BACKENDS = ("auto", "cholespy", "cholmod", "scipy")
+_FACTORS = {"cholespy": _CholespyFactor, "cholmod": _CholmodFactor, "scipy": _ScipyFactor}
+
+
+def factorize(A: sp.spmatrix, backend: str = "auto", many_solves: bool = True):
+    """(factor with ``.solve(b)``, backend name) of the symmetric positive definite ``A``.
+
+    backend 'auto': cholespy where many solves follow (its solve is the fastest here), CHOLMOD
+    supernodal through cvxopt where few do (its factorisation is), each falling back to the other
+    and then to scipy's sparse LU, with a warning. A named backend is used or raises.
+    """
+    if backend not in FACTOR_BACKENDS:
+        raise ValueError(f"backend must be one of {FACTOR_BACKENDS}, got {backend!r}")
+    if backend != "auto":
+        return _FACTORS[backend](A), backend
+    order = ("cholespy", "cholmod") if many_solves else ("cholmod", "cholespy")
+    for name in order:
         try:
-            return _CholespyFactor(A), "cholespy"
+            return _FACTORS[name](A), name
         except Exception as exc:  # noqa: BLE001 - any refusal falls back, loudly
-            if backend == "cholespy":
-                raise
-            warnings.warn(f"cholespy could not factorise the Poisson system ({exc}); using scipy splu", stacklevel=3)
+            warnings.warn(f"{name} could not factorise the system ({exc}); trying the next backend", stacklevel=3)
     return _ScipyFactor(A), "scipy"
 
 
@@ -114,7 +156,9 @@ class PoissonSystem:
             each once. Anchor targets (``solve``'s T_a, ``anchor_positions``) follow this order.
         anchor_weight: lambda of Eqn. 3.
         planar: keep z = 0 (2D meshes); defaults to "all of V0 has z = 0".
-        backend: "auto" (cholespy, scipy fallback with a warning), "cholespy" or "scipy".
+        backend: "auto" (CHOLMOD supernodal through cvxopt, the fastest factorisation; then cholespy,
+            then scipy, with a warning), "cholmod", "cholespy" or "scipy". See
+            :meth:`switch_to_fast_solves` for runs that solve many times.
 
     Attributes:
         G (3F, V), M (3F, 3F), L (V, V) as scipy sparse; J0: torch float64 (F, 3, 3) source Jacobians.
@@ -161,7 +205,8 @@ class PoissonSystem:
         self._GtM = (self.G.T @ self.M).tocsr()  # (V, 3F)
         self._MG = self._GtM.T.tocsr()  # (3F, V)
         self._Lt = self.L.T.tocsr()
-        self._factor, self.backend = _factorize(self.A, backend)
+        self._factor, self.backend = factorize(self.A, backend, many_solves=False)
+        self._auto_backend = backend == "auto"
         self._anchor_t = torch.as_tensor(anchor_ids, device=self.device)
         self._planar_mask = torch.ones(3, 3, dtype=torch.float64, device=self.device)
         self._planar_mask[2, :] = 0.0  # row 2 = dz/dx_i: a 2D mesh never leaves z = 0
@@ -214,6 +259,16 @@ class PoissonSystem:
         J = J.to(torch.float64)
         anchor_targets = anchor_targets.to(device=J.device, dtype=torch.float64)
         return _Solve.apply(J, anchor_targets, self)
+
+    def switch_to_fast_solves(self) -> None:
+        """Before many full solves (the SecondStage: two per iteration), trade an automatically chosen
+        CHOLMOD factor for cholespy's, whose solve is about twice as fast (a second factorisation,
+        once; the solutions agree to rounding). A named backend is kept."""
+        if self._auto_backend and self.backend == "cholmod":
+            try:
+                self._factor, self.backend = _CholespyFactor(self.A), "cholespy"
+            except Exception as exc:  # noqa: BLE001 - keep the working factor
+                warnings.warn(f"cholespy could not factorise the system ({exc}); keeping CHOLMOD's", stacklevel=2)
 
     def restricted(self, ids, max_bytes: int = 2**29) -> RestrictedSolve | None:
         """A :class:`RestrictedSolve` for the vertices ``ids``, or None where its W (3F x k float64)

@@ -66,7 +66,7 @@ class JacobianSmoother:
     """
 
     def __init__(self, V: np.ndarray, F: np.ndarray, length: float, backend: str = "auto"):
-        from apap_mi.geometry.poisson import _factorize
+        from apap_mi.geometry.poisson import factorize
 
         if not (length >= 0 and np.isfinite(length)):
             raise ValueError(f"smoothing length must be a finite number >= 0, got {length}")
@@ -77,7 +77,7 @@ class JacobianSmoother:
         self._factor = None
         if self.lam > 0:
             A = sp.identity(self.n_faces, format="csr") + self.lam * face_graph_laplacian(self.n_faces, pairs)
-            self._factor, self.backend = _factorize(A, backend)
+            self._factor, self.backend = factorize(A, backend, many_solves=True)  # one solve per iteration
 
     def __call__(self, g: torch.Tensor) -> torch.Tensor:
         if g.shape[0] != self.n_faces:
