@@ -271,6 +271,7 @@ def test_resource_check_refuses_what_no_live_node_has():
 # Whole batches
 
 
+@pytest.mark.slow  # about a minute each: `make test-all`
 def test_ray_gives_the_numbers_of_jobs_1(inputs, reference, cluster, tmp_path):
     run = batch(inputs, "--out", tmp_path, "--ray", cluster)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
@@ -286,6 +287,7 @@ def test_ray_gives_the_numbers_of_jobs_1(inputs, reference, cluster, tmp_path):
         [("up_apap", "complete", 1), ("right_lh", "complete", 1), ("up_arap", "complete", 1)]
 
 
+@pytest.mark.slow  # about a minute each: `make test-all`
 def test_a_lost_worker_is_retried_and_a_second_invocation_skips_what_finished(inputs, reference, cluster, tmp_path):
     runs = read_manifest(inputs)
     manifest = write_manifest(inputs.parent / "lh.jsonl", [runs[1]])

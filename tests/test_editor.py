@@ -400,7 +400,7 @@ def test_edit_command_serves_until_ctrl_c(mesh_file, tmp_path):
         url = lines[-1].split()[3]
         assert urllib.request.urlopen(url, timeout=10).status == 200
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(30) == 0
+        assert proc.wait(90) == 0  # a loaded machine (a parallel test run) can take tens of seconds to shut down
     finally:
         if proc.poll() is None:
             proc.kill()

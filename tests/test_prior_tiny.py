@@ -274,6 +274,36 @@ def test_train_prior_command_on_given_data(tmp_path):
     assert len((tmp_path / "run" / "log.jsonl").read_text().splitlines()) == 2
     prior = TinyPrior(tmp_path / "run" / "final", object_name="mug_01")
     assert prior.category == "mug"
+    assert not (tmp_path / "run" / "steps").exists()  # nothing kept without --keep-every
+
+
+def test_train_prior_keep_every_keeps_loadable_weights_of_those_steps(tmp_path):
+    """--keep-every 2 keeps steps 2 and 4 (the layout --model loads); step 4's are the final weights,
+    step 2's differ from them; a K that is no multiple of --checkpoint-every is refused."""
+    from apap_mi.cli import main
+    from apap_mi.prior.tiny import load_tiny
+
+    toy_renders(4).save(tmp_path / "d.npz")
+    base = ["train-prior", "--data", str(tmp_path / "d.npz"), "--steps", "4", "--batch-size", "4",
+            "--checkpoint-every", "2", "--image-size", "8", "--channels", "8,16", "--norm-groups", "4",
+            "--head-dim", "8", "--no-progress"]
+    assert main(base + ["--out", str(tmp_path / "run"), "--keep-every", "2"]) == 0
+    kept = sorted(p.name for p in (tmp_path / "run" / "steps").iterdir())
+    assert kept == ["000002", "000004"]
+    final = load_tiny(tmp_path / "run" / "final")[1].state_dict()
+    step4 = load_tiny(tmp_path / "run" / "steps" / "000004")[1].state_dict()
+    step2 = load_tiny(tmp_path / "run" / "steps" / "000002")[1].state_dict()
+    assert all(torch.equal(final[k], step4[k]) for k in final)
+    assert any(not torch.equal(final[k], step2[k]) for k in final)
+    meta = json.loads((tmp_path / "run" / "steps" / "000002" / "config.json").read_text())["training"]
+    assert meta["step"] == 2 and meta["train_eval"] > 0  # the log record of that checkpoint
+    assert main(base + ["--out", str(tmp_path / "bad"), "--keep-every", "3"]) == 2
+    # --time-limit pauses after the first step past it, at a checkpoint that --resume finishes
+    assert main(base + ["--out", str(tmp_path / "timed"), "--time-limit", "1e-9"]) == 0
+    assert torch.load(tmp_path / "timed" / "checkpoint.pt", weights_only=False)["state"]["step"] == 1
+    assert not (tmp_path / "timed" / "final").exists()
+    assert main(base + ["--out", str(tmp_path / "timed"), "--resume"]) == 0
+    assert (tmp_path / "timed" / "final" / "unet.safetensors").is_file()
 
 
 # -- instance adaptation ---------------------------------------------------------------------------
@@ -284,6 +314,30 @@ def _fixed_loss(prior, images, masks, seed=11):
         losses = [prior.denoising_loss(images + (1 - masks) * torch.rand(len(images), 3, 1, 1, generator=g), g)
                   for _ in range(16)]
     return float(torch.stack(losses).mean())
+
+
+def test_seeded_finetune_gives_the_same_adapter_every_time():
+    """peft draws LoRA's A from torch's global generator: a seeded finetune must not depend on it, so
+    two seeded runs adapt identically whatever ran before. Negative controls: another seed; no seed."""
+    from apap_mi.prior.lora import LoRATrainConfig, lora_state_dict
+
+    data = toy_renders(2)
+    images = torch.from_numpy(data.images[2:4]).permute(0, 3, 1, 2).float() / 255
+    masks = torch.from_numpy(data.masks[2:4])[:, None].float() / 255
+
+    def adapter(seed, draws):
+        prior = TinyPrior.from_config(tiny_config(), seed=2, category="mug", lora=LoRATrainConfig(rank=4))
+        torch.rand(draws)  # what ran before moved the global generator
+        generator = None if seed is None else torch.Generator().manual_seed(seed)
+        prior.finetune(images, masks, steps=3, generator=generator, progress=False)
+        return lora_state_dict(prior.unet)
+
+    a, b, c = adapter(0, 1), adapter(0, 2), adapter(5, 1)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+    # unseeded, the adapter follows the global generator (what seeded runs are now protected from)
+    d, e = adapter(None, 1), adapter(None, 2)
+    assert any(not torch.equal(d[k], e[k]) for k in d)
 
 
 def test_finetune_lowers_the_denoising_loss_and_adapter_round_trips(tmp_path):

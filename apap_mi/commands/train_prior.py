@@ -37,6 +37,8 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue DIR/checkpoint.pt (same flags required)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--time-limit", type=float, default=None, metavar="MIN",
+                   help="pause after MIN minutes at a checkpoint that --resume continues (e.g. a bounded GPU session)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the small model's "
                    "kernels gain nothing from more)")
 
@@ -146,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads < 1:
         raise UserError("--threads must be >= 1")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise UserError(f"--time-limit must be a number of minutes > 0, got {args.time_limit}")
     if args.keep_every < 0 or (args.keep_every and args.keep_every % args.checkpoint_every):
         raise UserError(f"--keep-every {args.keep_every} must be 0 or a multiple of --checkpoint-every "
                         f"{args.checkpoint_every} (weights are kept at checkpoints)")
@@ -170,7 +174,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"[apap-mi] {len(train_set)} training images, {0 if heldout is None else len(heldout)} held out, "
           f"{len(model_cfg.categories)} categories at {model_cfg.image_size}px")
     state = train(args.out, train_set, heldout, model_cfg, cfg, resume=args.resume, device=args.device,
-                  progress=not args.no_progress, on_checkpoint=draw_samples, data_info=data_info)
+                  progress=not args.no_progress, on_checkpoint=draw_samples, data_info=data_info,
+                  time_limit=None if args.time_limit is None else 60.0 * args.time_limit)
     last = state.evals[-1] if state.evals else {}
     print(f"[apap-mi] step {state.step}/{cfg.steps} in {state.seconds / 60:.1f} min; "
           f"train-subset loss {last.get('train_eval', float('nan')):.4f}, held-out {last.get('heldout_eval', float('nan')):.4f}; "

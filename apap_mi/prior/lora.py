@@ -102,10 +102,13 @@ def inject_lora(
     target_modules: Sequence[str] = LORA_TARGETS,
     alpha: float | None = None,
     adapter_name: str = "default",
+    generator: torch.Generator | None = None,
 ):
     """Freeze ``model`` and add trainable LoRA (A ~ N(0, 1/r), B = 0) to the target linear layers.
 
     The LoRA parameters are kept in float32 whatever the model's dtype, so fp16 models train stably.
+    peft draws A from torch's global generator; with ``generator`` it is seeded from that generator
+    (and the global state left as it was), so that a seeded run adapts the same way every time.
     Returns the peft ``LoraConfig`` used.
     """
     from peft import LoraConfig, inject_adapter_in_model
@@ -125,7 +128,13 @@ def inject_lora(
         target_modules=list(target_modules),
     )
     model.requires_grad_(False)
-    inject_adapter_in_model(config, model, adapter_name=adapter_name)
+    if generator is None:
+        inject_adapter_in_model(config, model, adapter_name=adapter_name)
+    else:
+        seed = int(torch.randint(2**31 - 1, (1,), generator=generator))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            inject_adapter_in_model(config, model, adapter_name=adapter_name)
     for p in lora_parameters(model):
         p.data = p.data.float()
         p.requires_grad_(True)

@@ -329,7 +329,7 @@ class StableDiffusionPrior(Prior):
         """
         self._check_images(images)
         if not self.adapted:
-            inject_lora(self.unet, self.lora.rank, self.lora.target_modules, self.lora.alpha)
+            inject_lora(self.unet, self.lora.rank, self.lora.target_modules, self.lora.alpha, generator=generator)
         _, cond = self.text_embeddings(self.prompt)
 
         def encode(x: torch.Tensor) -> torch.Tensor:

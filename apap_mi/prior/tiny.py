@@ -248,7 +248,7 @@ class TinyPrior(Prior):
         """
         if not lora_lib.has_lora(self.unet):
             lora_lib.inject_lora(self.unet, rank=self.lora.rank, target_modules=self.lora.target_modules,
-                                 alpha=self.lora.alpha)
+                                 alpha=self.lora.alpha, generator=generator)
         self.unet.train()
         try:
             losses = lora_lib.finetune_lora(

@@ -308,6 +308,7 @@ def train(
     on_checkpoint: Callable[[int, torch.nn.Module], None] | None = None,
     stop_after: int | None = None,
     data_info: dict | None = None,
+    time_limit: float | None = None,
 ) -> TrainState:
     """Train (or resume) the embedded prior; writes checkpoint, log, loss curve and ``final/`` to out_dir.
 
@@ -315,6 +316,8 @@ def train(
     ``stop_after`` ends the run after that many steps of this call (a resumable pause, for tests).
     ``on_checkpoint(step, ema_unet)`` runs after each checkpoint (e.g. to draw a sample grid).
     ``data_info`` (how the data was made) is recorded in ``final/config.json``.
+    ``time_limit`` (seconds of this call) pauses the run at the first step past it, as ``stop_after``
+    does: a checkpoint that ``resume`` continues (e.g. one bounded session on a borrowed GPU).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -326,7 +329,8 @@ def train(
     def checkpoint() -> None:
         _checkpoint(out, run, state, model_cfg, cfg, data, heldout)
 
-    _optimise(run, state, data, end, model_cfg, cfg, checkpoint, on_checkpoint, progress)
+    deadline = None if time_limit is None else time.perf_counter() + time_limit
+    _optimise(run, state, data, end, model_cfg, cfg, checkpoint, on_checkpoint, progress, deadline)
     if state.step % cfg.checkpoint_every and state.step != cfg.steps:  # a pause between checkpoints
         checkpoint()
     if state.step == cfg.steps:
@@ -385,7 +389,8 @@ def _resume_or_begin(run: _Run, ckpt_path: Path, model_cfg: TinyPriorConfig, cfg
 
 def _optimise(run: _Run, state: TrainState, data: RenderSet, end: int, model_cfg: TinyPriorConfig,
               cfg: TrainConfig, checkpoint: Callable[[], None],
-              on_checkpoint: Callable[[int, torch.nn.Module], None] | None, progress: bool) -> None:
+              on_checkpoint: Callable[[int, torch.nn.Module], None] | None, progress: bool,
+              deadline: float | None = None) -> None:
     """Steps from ``state.step`` up to ``end``, with a checkpoint every ``cfg.checkpoint_every`` and at the last."""
     from apap_mi.progress import progress_bar
 
@@ -404,6 +409,8 @@ def _optimise(run: _Run, state: TrainState, data: RenderSet, end: int, model_cfg
             checkpoint()
             if on_checkpoint is not None:
                 on_checkpoint(state.step, run.ema)
+        if deadline is not None and time.perf_counter() > deadline:
+            break  # train() writes the pause checkpoint
     bar.close()
 
 
