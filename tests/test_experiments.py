@@ -360,6 +360,22 @@ def test_bench_deform_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_bench_scale_runs_two_revisions_side_by_side(tmp_path):
+    """A 162-vertex case of bench_scale.py against the committed HEAD: one row per code, a ratio row."""
+    assert script("bench_scale").main(["--sizes", "2", "--iters-first", "3", "--iters-second", "2", "--baseline", "HEAD",
+                                       "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "bench_scale.json").read_text())
+    assert [(r["code"], r["vertices"]) for r in data["rows"]] == [("baseline", 162), ("this", 162)]
+    assert all(r["measured_its"] == "3+2" and r["stage2_it_s"] > 0 and 0.1 < r["peak_gb"] < 8 for r in data["rows"])
+    (ratio,) = data["ratios"]
+    assert ratio["stage1_it"] > 0 and np.isfinite(ratio["max_dV"])
+    assert "apap_baseline_" in data["runs"][0]["code"]  # the exported revision's apap_mi ran, not this tree's
+    assert Path(data["runs"][1]["code"]) == Path(__file__).resolve().parents[1]
+    with pytest.raises(SystemExit, match="--baseline nosuchrev"):
+        script("bench_scale").main(["--sizes", "2", "--baseline", "nosuchrev", "--out", str(tmp_path)])
+
+
+@pytest.mark.slow
 def test_complex_deform_plumbing(tmp_path):
     """One case of the complex-deformation script with prior 'none' (every Alg. 1 row is L_h only), tiny pictures."""
     assert script("complex_deform").main(["--prior", "none", "--cases", "neck", "--iters-first", "3", "--size", "32",
