@@ -142,6 +142,7 @@ def main(argv=None) -> int:
     entries = [evaluate(args, m) for m in models(args)]
     rows = [summary(e) for e in entries]
     stem = args.out / "prior_scaling"
+    args.out.mkdir(parents=True, exist_ok=True)
     figure(rows, stem.with_suffix(".png"))
     notes = "\n".join([
         f"- Training run: `{args.train_dir}` (its command in the module docstring); each 'step N' row is the EMA "
