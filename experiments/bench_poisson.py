@@ -34,7 +34,7 @@ from scipy.sparse.linalg import splu
 import apap_mi  # noqa: F401  (libLLVM before drjit)
 from apap_mi.deform import handle_loss
 from apap_mi.geometry import Mesh, PoissonSystem, normalize
-from apap_mi.geometry.operators import flatten_jacobians
+from apap_mi.geometry.operators import flatten_jacobians, unflatten_jacobians
 
 
 # The benchmark's inputs, defined here so that the stored timings keep their meaning when test fixtures change.
@@ -84,7 +84,7 @@ class SplSolve(torch.autograd.Function):
     def backward(ctx, g):
         ref = ctx.ref
         y = ref["lu"].solve(g.numpy())
-        gJ = (ref["R"].T @ y).reshape(-1, 3, 3).swapaxes(1, 2)
+        gJ = unflatten_jacobians(ref["R"].T @ y)
         return torch.from_numpy(np.ascontiguousarray(gJ)), None, None
 
 

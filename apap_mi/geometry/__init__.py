@@ -9,7 +9,7 @@ _WHERE = {
     **dict.fromkeys(["DEFAULT_COLOR", "Mesh", "MeshError", "Normalization", "clean", "double_areas",
                      "drop_small_components", "face_components", "load_mesh", "normalize", "save_obj", "unit_box"],
                     "mesh"),
-    **dict.fromkeys(["flatten_jacobians", "grad", "jacobians", "laplacian", "mass"], "operators"),
+    **dict.fromkeys(["flatten_jacobians", "grad", "jacobians", "laplacian", "mass", "unflatten_jacobians"], "operators"),
     **dict.fromkeys(["PoissonSystem", "check_anchored_components"], "poisson"),
     **dict.fromkeys(["HeatGeodesics", "heat_geodesic_distance"], "geodesic"),
 }

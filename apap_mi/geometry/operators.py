@@ -58,10 +58,14 @@ def laplacian(G: sp.spmatrix, M: sp.spmatrix) -> sp.csr_matrix:
 
 def jacobians(G: sp.spmatrix, V: np.ndarray) -> np.ndarray:
     """J = (G V) as (F, 3, 3) per-face Jacobians, ``J[f, k, i] = dV_k/dx_i`` (Eqn. 1)."""
-    nF = G.shape[0] // 3
-    return np.ascontiguousarray((G @ V).reshape(nF, 3, 3).transpose(0, 2, 1))
+    return np.ascontiguousarray(unflatten_jacobians(G @ V))
 
 
 def flatten_jacobians(J):
     """Inverse of :func:`jacobians`' layout: (F, 3, 3) -> (3F, 3) in G's row order (numpy or torch)."""
     return J.swapaxes(1, 2).reshape(-1, 3)
+
+
+def unflatten_jacobians(j):
+    """(3F, 3) in G's row order -> (F, 3, 3) in :func:`jacobians`' layout (numpy or torch; a view)."""
+    return j.reshape(-1, 3, 3).swapaxes(1, 2)

@@ -17,7 +17,7 @@ import scipy.sparse as sp
 import torch
 
 from apap_mi.geometry.mesh import MeshError, face_components
-from apap_mi.geometry.operators import flatten_jacobians, grad, jacobians, laplacian, mass
+from apap_mi.geometry.operators import flatten_jacobians, grad, jacobians, laplacian, mass, unflatten_jacobians
 
 
 class _ScipyFactor:
@@ -137,7 +137,7 @@ class _Solve(torch.autograd.Function):
         grad_J = grad_T = None
         if ctx.needs_input_grad[0]:
             # d/dJ of <y, R vec(J)> = R^T y, laid out back as (F, 3, 3)
-            gJ = s._apply_rhs_transpose(s._numpy(y)).reshape(-1, 3, 3).swapaxes(1, 2)
+            gJ = unflatten_jacobians(s._apply_rhs_transpose(s._numpy(y)))
             grad_J = torch.as_tensor(np.ascontiguousarray(gJ), device=grad_V.device, dtype=grad_V.dtype)
             if s.planar:
                 grad_J = grad_J * s._planar_mask
@@ -300,7 +300,7 @@ class _RestrictedSolve(torch.autograd.Function):
         s = rs.system
         grad_J = grad_T = None
         if ctx.needs_input_grad[0]:
-            grad_J = (rs._W @ grad_out).reshape(-1, 3, 3).swapaxes(1, 2)  # (3F, 3) -> J's layout
+            grad_J = unflatten_jacobians(rs._W @ grad_out)
             if s.planar:
                 grad_J = grad_J * s._planar_mask
         if ctx.needs_input_grad[1]:
