@@ -52,24 +52,36 @@ FULL = {"iters_first": 300, "iters_second": 1000}
 GOAL_SECONDS, GOAL_GB = 300.0, 4.0  # a full 3D default edit of ~160k vertices
 
 
+def scale_case(subdivisions: int):
+    """(mesh, edit) of one size: the ellipsoid named 'vase', its top vertex up by 0.1, its bottom the anchor.
+
+    Built here rather than imported from ``bench_poisson``: the children of a ``--baseline`` run import
+    this module with an older ``apap_mi``, which ``bench_poisson`` may outgrow."""
+    import numpy as np
+    import trimesh
+
+    from apap_mi.edit import Edit
+    from apap_mi.geometry import Mesh, normalize
+
+    m = trimesh.creation.icosphere(subdivisions=subdivisions)
+    mesh = normalize(Mesh(np.asarray(m.vertices) * np.array([1.0, 0.8, 0.6]), np.asarray(m.faces), name="vase"))
+    top, bottom = int(np.argmax(mesh.V[:, 1])), int(np.argmin(mesh.V[:, 1]))
+    return mesh, Edit([top], mesh.V[[top]] + [0.0, 0.1, 0.0], [bottom], mesh.V[[bottom]])
+
+
 def child(args) -> int:
     """One (size, code) case in this process: its measurements to ``args.json``."""
     import resource
 
     import numpy as np
-    import trimesh
 
     import apap_mi
     from apap_mi.deform import DeformConfig, deform
-    from apap_mi.edit import Edit
-    from apap_mi.geometry import Mesh, PoissonSystem, normalize
+    from apap_mi.geometry import PoissonSystem
 
-    m = trimesh.creation.icosphere(subdivisions=args.child)
-    mesh = normalize(Mesh(np.asarray(m.vertices) * np.array([1.0, 0.8, 0.6]), np.asarray(m.faces), name="vase"))
-    top, bottom = int(np.argmax(mesh.V[:, 1])), int(np.argmin(mesh.V[:, 1]))
-    edit = Edit([top], mesh.V[[top]] + [0.0, 0.1, 0.0], [bottom], mesh.V[[bottom]])
+    mesh, edit = scale_case(args.child)
     t0 = time.perf_counter()
-    PoissonSystem(mesh.V, mesh.F, [bottom])
+    PoissonSystem(mesh.V, mesh.F, edit.anchor_ids)
     factorise = time.perf_counter() - t0
     settings = json.loads(args.settings)
     config = DeformConfig(prior="tiny", object_name="vase", **settings)

@@ -33,13 +33,11 @@ def main(argv=None) -> int:
 
     import numpy as np
     import torch
-    import trimesh
 
     import apap_mi  # noqa: F401  (libLLVM before drjit)
     import mitsuba as mi
     from apap_mi.deform import DeformConfig, StopRequested, deform
-    from apap_mi.edit import Edit
-    from apap_mi.geometry import Mesh, normalize
+    from experiments.bench_scale import scale_case
 
     print(json.dumps({"torch": torch.__version__, "cuda": torch.cuda.is_available(),
                       "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
@@ -48,10 +46,7 @@ def main(argv=None) -> int:
         print("no CUDA device or no cuda_ad_rgb variant: nothing to check here")
         return 1
 
-    m = trimesh.creation.icosphere(subdivisions=args.subdivisions)
-    mesh = normalize(Mesh(np.asarray(m.vertices) * np.array([1.0, 0.8, 0.6]), np.asarray(m.faces), name="vase"))
-    top, bottom = int(np.argmax(mesh.V[:, 1])), int(np.argmin(mesh.V[:, 1]))
-    edit = Edit([top], mesh.V[[top]] + [0.0, 0.1, 0.0], [bottom], mesh.V[[bottom]])
+    mesh, edit = scale_case(args.subdivisions)
     overrides = {} if args.iters_second is None else {"iters_second": args.iters_second}
     config = DeformConfig(prior="tiny", object_name="vase", device="cuda", **overrides)
 
