@@ -11,7 +11,7 @@ import pytest
 import apap_mi  # noqa: F401  (sets up libLLVM before anything imports drjit)
 from apap_mi.geometry import face_components
 from apap_mi.synth import CATEGORIES, edit_names, family, make_edit, make_edits, ranges
-from apap_mi.synth.edits import _boundary_vertices
+from apap_mi.geometry.mesh import boundary_vertices
 
 
 def _min_angles_deg(V, F):
@@ -165,7 +165,7 @@ def test_planar_edit_is_a_textured_2d_mesh_with_the_edit_projected():
     assert _min_angles_deg(S.V, S.F).min() > 20.0
     assert len(np.unique(face_components(S.F, len(S.V)))) == 1
     # the handle's ring shows as a hole: two boundary loops (outline and hole)
-    boundary = _boundary_vertices(S.F, len(S.V))
+    boundary = boundary_vertices(S.F, len(S.V))
     E = np.sort(np.concatenate([S.F[:, [0, 1]], S.F[:, [1, 2]], S.F[:, [2, 0]]]), axis=1)
     uniq, counts = np.unique(E, axis=0, return_counts=True)
     loops = face_components(np.column_stack([uniq[counts == 1], uniq[counts == 1][:, 0]]), len(S.V))
@@ -177,7 +177,7 @@ def test_planar_edit_is_a_textured_2d_mesh_with_the_edit_projected():
     h = e.handle_id
     assert boundary[h] and e.part_names[e.labels[h]] in e.moving_parts
     assert e.handle_targets[0, 2] == 0.0 and np.linalg.norm(e.handle_targets[0] - S.V[h]) > 0.01
-    T_boundary = T.V[_boundary_vertices(T.F, len(T.V))]
+    T_boundary = T.V[boundary_vertices(T.F, len(T.V))]
     assert np.linalg.norm(T_boundary - e.handle_targets[0], axis=1).min() < 0.02
 
 

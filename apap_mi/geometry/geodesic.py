@@ -18,17 +18,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from apap_mi.geometry.mesh import double_areas, face_components
+from apap_mi.geometry.mesh import boundary_vertices, double_areas, face_components
 from apap_mi.geometry.operators import grad, laplacian, mass
-
-
-def boundary_vertices(F: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(V,) bool: vertices on an edge that only one face uses."""
-    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(E, axis=0, return_counts=True)
-    out = np.zeros(n_vertices, dtype=bool)
-    out[uniq[counts == 1].ravel()] = True
-    return out
 
 
 class HeatGeodesics:

@@ -141,6 +141,15 @@ def face_components(F: np.ndarray, n_vertices: int) -> np.ndarray:
     return labels
 
 
+def boundary_vertices(F: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) bool: vertices on an edge that only one face uses."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(E, axis=0, return_counts=True)
+    out = np.zeros(n_vertices, dtype=bool)
+    out[uniq[counts == 1].ravel()] = True
+    return out
+
+
 def double_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(F,) twice the area of each triangle."""
     e1 = V[F[:, 1]] - V[F[:, 0]]

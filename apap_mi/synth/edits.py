@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from apap_mi.geometry.mesh import Mesh, unit_box
+from apap_mi.geometry.mesh import Mesh, boundary_vertices, unit_box
 from apap_mi.synth.catalog import family
 from apap_mi.synth.family import Family, as_dict
 from apap_mi.synth.planar import PlanarConfig, planar_from_mesh
@@ -279,14 +279,6 @@ def planar_edit(edit: SynthEdit, config: PlanarConfig = PlanarConfig()) -> Synth
     return _planar_edit(edit, planar_from_mesh(edit.source, edit.labels, config), config)
 
 
-def _boundary_vertices(F: np.ndarray, n: int) -> np.ndarray:
-    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(E, axis=0, return_counts=True)
-    boundary = np.zeros(n, dtype=bool)
-    boundary[uniq[counts == 1].ravel()] = True
-    return boundary
-
-
 def _planar_edit(edit: SynthEdit, view, config: PlanarConfig) -> SynthEdit:
     if len(edit.handle_ids) != 1:
         raise ValueError(f"edit '{edit.edit_name}' has {len(edit.handle_ids)} handles; side views take one")
@@ -303,7 +295,7 @@ def _planar_edit(edit: SynthEdit, view, config: PlanarConfig) -> SynthEdit:
             f"edit '{edit.edit_name}' of {edit.category} seed {edit.seed} moves its handle only along the "
             "view direction: it is invisible in the side view (use edit_names(..., dim='2d'))"
         )
-    boundary = _boundary_vertices(view.mesh.F, len(V2))
+    boundary = boundary_vertices(view.mesh.F, len(V2))
     moving = boundary & np.isin(np.asarray(edit.part_names)[view.labels], edit.moving_parts)
     h = _nearest(V2, p_h, moving if moving.any() else boundary)
     if turn:
