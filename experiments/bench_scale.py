@@ -114,6 +114,8 @@ def export_revision(rev: str, into: Path) -> Path:
 
 
 def run_case(subdivisions: int, code_root: Path | None, label: str, settings: dict, progress: bool) -> dict:
+    import numpy as np
+
     with tempfile.TemporaryDirectory() as tmp:
         out_json = Path(tmp) / "case.json"
         cmd = [sys.executable, str(Path(__file__).resolve()), "--child", str(subdivisions), "--json", str(out_json),
@@ -127,7 +129,7 @@ def run_case(subdivisions: int, code_root: Path | None, label: str, settings: di
         if proc.returncode != 0:
             raise SystemExit(f"error: the {label} case at {subdivisions} subdivisions failed:\n{proc.stderr or ''}")
         r = json.loads(out_json.read_text())
-        r["V"] = __import__("numpy").load(str(out_json) + ".V.npy")
+        r["V"] = np.load(str(out_json) + ".V.npy")
     r["label"], r["process_s"] = label, time.perf_counter() - t0
     print(f"[bench_scale] {label:8} {r['vertices']:7d} V: deform {r['deform_s']:.1f} s, "
           f"peak {r['peak_rss_gb']:.2f} GB", flush=True)
