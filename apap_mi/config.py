@@ -71,6 +71,11 @@ class DeformConfig:
     """Upper end of the SDS timestep range t ~ U[t_min, t_max] (fractions of the training steps);
     None -> from the preset (None there: the prior's own, 0.98, the paper's, for both shipped priors). Lower values keep the
     prior on fine detail: at high t it only sees a blurred silhouette of the render."""
+    sds_t_max_end: float | None = None
+    """A decreasing timestep schedule: the upper end of the SDS timestep range falls linearly from
+    ``sds_t_max`` at the SecondStage's first iteration to this value at its last (DreamTime, Huang et
+    al. 2023: the prior settles coarse structure first and detail last); 0 -> no schedule (the
+    paper's uniform t); None -> from the preset."""
     sds_draws: int | None = None
     """(t, eps) draws averaged per SDS gradient; None -> from the preset (1, the paper's, unless the
     prior's preset says otherwise). K draws have 1/K of one draw's variance; the embedded prior
@@ -193,6 +198,9 @@ class DeformConfig:
         if self.sds_t_max is not None and not 0 < self.sds_t_max <= 1:
             raise ConfigError(f"{flag_name('sds_t_max')} must lie in (0, 1] (a fraction of the prior's timesteps), "
                               f"got {self.sds_t_max}")
+        if self.sds_t_max_end is not None and not 0 <= self.sds_t_max_end <= 1:
+            raise ConfigError(f"{flag_name('sds_t_max_end')} must lie in [0, 1] (a fraction of the prior's timesteps; "
+                              f"0: no schedule), got {self.sds_t_max_end}")
         if self.lora_dir is not None:
             if self.prior == "none":
                 raise ConfigError(f"{flag_name('lora_dir')} loads an adapter into the SecondStage's prior, and "

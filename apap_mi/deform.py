@@ -355,6 +355,14 @@ def sds_with_t_max(sds, t_max: float):
     return dataclasses.replace(sds, t_max=t_max)
 
 
+def sds_with_t_max_end(sds, t_max_end: float):
+    """The prior's SDS settings with a decreasing schedule: t_max falls linearly to ``t_max_end``."""
+    if not sds.t_min < t_max_end <= sds.t_max:
+        raise DeformError(f"sds_t_max_end {t_max_end} must lie in (t_min, t_max] = ({sds.t_min}, {sds.t_max}] "
+                          "of the prior's SDS range: the schedule only lowers t_max")
+    return dataclasses.replace(sds, t_max_end=t_max_end)
+
+
 def remap_edit(edit: Edit, old_to_new: np.ndarray) -> Edit:
     """The edit on a mesh whose vertices were renumbered (``old_to_new[i] = -1``: removed)."""
     h, a = old_to_new[edit.handle_ids], old_to_new[edit.anchor_ids]
@@ -497,6 +505,9 @@ def configured_prior(config: DeformConfig, prior=None):
     if config.sds_t_max is not None:
         prior = copy.copy(prior)
         prior.sds = sds_with_t_max(prior.sds, config.sds_t_max)
+    if config.sds_t_max_end:
+        prior = copy.copy(prior)
+        prior.sds = sds_with_t_max_end(prior.sds, config.sds_t_max_end)
     if config.sds_draws is not None and config.sds_draws != prior.sds.draws:
         if config.sds_draws > 1 and not prior.batched_draws:
             raise DeformError(f"prior {prior.name!r} draws one (t, eps) per SDS gradient; --sds-draws "
@@ -656,7 +667,8 @@ def _result(problem: Problem, config: DeformConfig, state: _State, trust: dict |
 
 
 def _make_sds_term(renderer, prior, config: DeformConfig):
-    """L_SDS(R(V, C_i)) for a view sampled uniformly per iteration, over a random background."""
+    """L_SDS(R(V, C_i)) for a view sampled uniformly per iteration, over a random background; the prior
+    is told how far the SecondStage has come (for a timestep schedule, ``SDSConfig.t_max_end``)."""
 
     def sds_term(V: torch.Tensor, it: int, gen: torch.Generator, timer) -> torch.Tensor:
         view = int(torch.randint(renderer.num_views, (1,), generator=gen))
@@ -666,7 +678,7 @@ def _make_sds_term(renderer, prior, config: DeformConfig):
             rgb, _ = renderer(V.float(), view=view, seed=render_seed, background=background.to(V.device), need_mask=False)
         with timer("prior"):
             image = rgb.permute(2, 0, 1)[None].to(config.device)
-            L_sds = prior.sds_loss(image, generator=gen)
+            L_sds = prior.sds_loss(image, generator=gen, progress=it / max(config.iters_second - 1, 1))
         return L_sds
 
     return sds_term

@@ -57,6 +57,9 @@ class Preset:
     """Adam learning rate of the SecondStage; None -> ``lr``."""
     sds_t_max: float | None = None
     """Upper end of the SDS timestep range; None -> the prior's own."""
+    sds_t_max_end: float = 0.0
+    """Upper end of the SDS timestep range at the SecondStage's end, falling linearly from ``sds_t_max``
+    (the paper: 0, no schedule: uniform t)."""
     sds_draws: int = 1
     """(t, eps) draws averaged per SDS gradient (the paper: 1)."""
     smooth_length: float = 0.0

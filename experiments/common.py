@@ -106,6 +106,9 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # two (t, eps) draws per gradient and the Large Steps preconditioner on J.
     Method("ours_smooth", "Ours (t_max 0.5, lr2 3e-4, 2 draws, smooth 0.05)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05))),
+    # A decreasing timestep schedule on top of the embedded preset (t_max 0.5 falls to this at the end).
+    Method("ours_anneal_0.25", "Ours (t_max 0.5 falling to 0.25)", overrides=(("sds_t_max_end", 0.25),)),
+    Method("ours_anneal_0.1", "Ours (t_max 0.5 falling to 0.1)", overrides=(("sds_t_max_end", 0.1),)),
     Method("ours_smooth_nolora", "Ours (as above, no LoRA)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05),
                       ("lora", False))),

@@ -152,8 +152,8 @@ def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch, tmp_path):
 
     seen = []
 
-    def recording(num_train_timesteps, sds, generator):
-        t = sample_timestep(num_train_timesteps, sds, generator)
+    def recording(num_train_timesteps, sds, generator, progress=0.0):
+        t = sample_timestep(num_train_timesteps, sds, generator, progress)
         seen.append((t, num_train_timesteps))
         return t
 
@@ -175,6 +175,52 @@ def test_sds_t_max_caps_the_sampled_timesteps(monkeypatch, tmp_path):
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="sds-t-max must lie in"):
             dataclasses.replace(cfg, sds_t_max=bad).resolved(m, e)
+
+
+def test_timestep_range_falls_linearly_to_t_max_end():
+    from apap_mi.prior.base import SDSConfig, timestep_range
+
+    flat = SDSConfig(t_min=0.02, t_max=0.5)
+    assert timestep_range(flat, 0.0) == timestep_range(flat, 1.0) == (0.02, 0.5)
+    cfg = SDSConfig(t_min=0.02, t_max=0.5, t_max_end=0.1)
+    assert timestep_range(cfg, 0.0) == (0.02, 0.5)
+    assert timestep_range(cfg, 1.0)[1] == pytest.approx(0.1)
+    assert timestep_range(cfg, 0.25)[1] == pytest.approx(0.4)
+    assert timestep_range(cfg, 7.0) == timestep_range(cfg, 1.0)  # clamped to the stage
+
+
+def test_sds_t_max_end_lowers_the_sampled_timesteps_over_the_stage(monkeypatch, tmp_path):
+    import apap_mi.prior.tiny as tiny
+    from apap_mi.prior.base import sample_timestep
+
+    seen = []
+
+    def recording(num_train_timesteps, sds, generator, progress=0.0):
+        t = sample_timestep(num_train_timesteps, sds, generator, progress)
+        seen.append((t, num_train_timesteps, progress, sds.t_max, sds.t_max_end))
+        return t
+
+    monkeypatch.setattr(tiny, "sample_timestep", recording)
+    m = grid_mesh(6, jitter=0.2)
+    e = Edit([40], m.V[[40]] + [0.0, 0.1, 0.0], [3], m.V[[3]])
+    cfg = DeformConfig(iters_first=0, iters_second=40, lora=False, resolution=24, spp=1, sds_t_max=0.6,
+                       sds_t_max_end=0.1, preset="paper")
+    prior = _tiny_prior()
+    r = deform(m, e, cfg, out_dir=tmp_path / "scheduled", prior=prior, progress=False)
+    assert prior.sds.t_max_end is None  # the caller's prior is left as it was
+    t, T, progress, t_max, t_max_end = (np.array(x) for x in zip(*seen))
+    assert len(t) == 40 and progress[0] == 0.0 and progress[-1] == 1.0 and np.all(np.diff(progress) > 0)
+    assert np.all(t <= np.round((0.6 + progress * (0.1 - 0.6)) * T))  # under the falling bound
+    assert t[-10:].max() <= round(0.225 * T[0])
+    assert json.loads((tmp_path / "scheduled" / "report.json").read_text())["sds"]["t_max_end"] == 0.1
+    assert r.config.sds_t_max_end == 0.1
+    seen.clear()  # negative control: without a schedule the late timesteps reach higher
+    deform(m, e, dataclasses.replace(cfg, sds_t_max_end=0.0), prior=prior, progress=False)
+    assert np.array([s[0] for s in seen[-10:]]).max() > round(0.225 * T[0])
+    with pytest.raises(DeformError, match="schedule only lowers t_max"):
+        deform(m, e, dataclasses.replace(cfg, sds_t_max_end=0.8), prior=prior, progress=False)
+    with pytest.raises(ValueError, match="sds-t-max-end must lie in"):
+        dataclasses.replace(cfg, sds_t_max_end=1.5).resolved(m, e)
 
 
 def test_resume_reproduces_uninterrupted_run(inputs, monkeypatch):

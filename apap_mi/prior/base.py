@@ -29,12 +29,27 @@ class SDSConfig:
     """(t, eps) draws averaged per SDS gradient (1: the paper's single draw). The average of K draws has
     1/K of the variance of one, at the cost of K denoiser evaluations (one batched call where the prior
     can batch them: ``Prior.batched_draws``)."""
+    t_max_end: float | None = None
+    """Upper end of the timestep range at the end of the SecondStage: t_max falls linearly from ``t_max``
+    to it over the stage (a decreasing schedule, as in DreamTime, Huang et al. 2023: coarse structure
+    first, detail last); None -> ``t_max`` throughout (the paper's uniform sampling)."""
 
 
-def sample_timestep(num_train_timesteps: int, cfg: SDSConfig, generator: torch.Generator | None) -> int:
-    """t ~ U[t_min, t_max] of the training timesteps, as an integer index."""
-    lo = int(round(cfg.t_min * num_train_timesteps))
-    hi = int(round(cfg.t_max * num_train_timesteps))
+def timestep_range(cfg: SDSConfig, progress: float = 0.0) -> tuple[float, float]:
+    """(t_min, t_max) at ``progress`` in [0, 1] of the SecondStage, as fractions of the training steps."""
+    if cfg.t_max_end is None:
+        return cfg.t_min, cfg.t_max
+    p = min(max(float(progress), 0.0), 1.0)
+    return cfg.t_min, cfg.t_max + p * (cfg.t_max_end - cfg.t_max)
+
+
+def sample_timestep(num_train_timesteps: int, cfg: SDSConfig, generator: torch.Generator | None,
+                    progress: float = 0.0) -> int:
+    """t ~ U[t_min, t_max] of the training timesteps, as an integer index (the range at ``progress``:
+    :func:`timestep_range`)."""
+    t_min, t_max = timestep_range(cfg, progress)
+    lo = int(round(t_min * num_train_timesteps))
+    hi = int(round(t_max * num_train_timesteps))
     return int(torch.randint(lo, hi + 1, (1,), generator=generator).item())
 
 
@@ -87,8 +102,12 @@ class Prior(abc.ABC):
     ``dataclasses.replace(prior.sds, t_max=0.5)``."""
 
     @abc.abstractmethod
-    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Scalar SDS loss for (B, 3, H, W) images in [0, 1]; its gradient is the SDS gradient of Eqn. 6."""
+    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
+                 progress: float = 0.0) -> torch.Tensor:
+        """Scalar SDS loss for (B, 3, H, W) images in [0, 1]; its gradient is the SDS gradient of Eqn. 6.
+
+        ``progress`` in [0, 1] is how far the SecondStage has come; it matters only with a timestep
+        schedule (``sds.t_max_end``)."""
 
     def finetune(
         self,
@@ -126,7 +145,8 @@ class NoPrior(Prior):
     def __init__(self) -> None:
         self.sds = SDSConfig()  # the interface's; L_SDS = 0 whatever it says
 
-    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
+                 progress: float = 0.0) -> torch.Tensor:
         return images.sum() * 0.0
 
 

@@ -292,7 +292,8 @@ class StableDiffusionPrior(Prior):
 
     # -- Prior interface --------------------------------------------------------------------
 
-    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
+                 progress: float = 0.0) -> torch.Tensor:
         """Scalar L_SDS of (B, 3, H, W) images in [0, 1]; d/dimages is the SDS gradient through the VAE.
 
         Random draws, in this order: t (``sample_timestep``), the VAE posterior sample, eps.
@@ -301,7 +302,7 @@ class StableDiffusionPrior(Prior):
 
         self._check_images(images)
         B = images.shape[0]
-        t = sample_timestep(self.num_train_timesteps, self.sds, generator)
+        t = sample_timestep(self.num_train_timesteps, self.sds, generator, progress)
         z = self.encode(self.resize(images), generator)
         eps = randn_tensor(z.shape, generator=generator, device=self.device, dtype=z.dtype)
         alpha_bar_t = self.alphas_cumprod[t]

@@ -182,7 +182,8 @@ class TinyPrior(Prior):
         eps = self.unet(torch.cat([x_t, x_t]), torch.cat([t, t]), class_labels=labels).sample
         return eps[:B], eps[B:]
 
-    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
+                 progress: float = 0.0) -> torch.Tensor:
         """SDS (Eqn. 6): grad = w(t) (eps_hat(x_t; y, t) - eps), w(t) = 1 - alpha_bar_t, clamped.
 
         images: (B, 3, H, W) in [0, 1] on the prior's device, resized to image_size. Returns the
@@ -192,7 +193,7 @@ class TinyPrior(Prior):
         """
         x0 = to_model_space(images.to(self.device, torch.float32), self.image_size)
         K, B = self.sds.draws, x0.shape[0]
-        ts = [sample_timestep(self.config.num_train_timesteps, self.sds, generator) for _ in range(K)]
+        ts = [sample_timestep(self.config.num_train_timesteps, self.sds, generator, progress) for _ in range(K)]
         eps = torch.randn((K * B, *x0.shape[1:]), generator=generator, device="cpu").to(self.device)
         t = torch.tensor(ts, device=self.device).repeat_interleave(B)
         alpha_bar = self.alphas_cumprod[t]
