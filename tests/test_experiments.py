@@ -397,6 +397,8 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     ("synth_plausibility", "sds_strength", ["--split", "validation", "--name", "sds_strength", "--methods", "ours",
                                              "ours_lr2_3e-4", "ours_wsds_0.3", "ours_tmax_0.5", "ours_tmax_0.3",
                                              "ours_tmax_0.5_lr2_3e-4", "lh_only", "arap"], (".md", ".csv", ".json")),
+    ("synth_plausibility", "synth_plausibility_embedded", ["--name", "synth_plausibility_embedded", "--n-reference", "60",
+                                                            "--methods", "ours", "lh_only", "arap"], (".md", ".csv", ".json")),
     ("synth_plausibility", "anneal_validation", ["--split", "validation", "--name", "anneal_validation", "--methods",
                                                   "ours", "ours_anneal_0.25", "lh_only"], (".md", ".csv", ".json")),
     ("fig3d_compare", "fig3d_compare", [], (".md", ".json")),
