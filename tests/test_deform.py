@@ -274,7 +274,7 @@ def test_non_finite_loss_stops_with_checkpoint(inputs):
     m, e, d = inputs
 
     class Exploding(type(_tiny_prior())):
-        def sds_loss(self, images, generator=None):
+        def sds_loss(self, images, generator=None, progress=0.0):
             return images.sum() * float("nan")
 
     prior = _tiny_prior()
@@ -308,9 +308,9 @@ def test_shaded_look_shows_the_prior_the_shape_of_a_plain_mesh(tmp_path):
         seen = []
         real = prior.sds_loss
 
-        def recording(images, generator=None, _real=real, _seen=seen):
+        def recording(images, generator=None, progress=0.0, _real=real, _seen=seen):
             _seen.append(images.detach().clone())
-            return _real(images, generator)
+            return _real(images, generator, progress)
 
         prior.sds_loss = recording
         cfg = DeformConfig(iters_first=0, iters_second=2, lora_steps=1, resolution=32, spp=2, look=look,
