@@ -50,9 +50,10 @@ def command(args) -> list[str]:
     keep = 2000 if args.steps >= 2000 else every
     cmd = [sys.executable, "-m", "apap_mi.cli", "train-prior", "--out", str(args.out), "--device", args.device,
            "--threads", str(args.threads), "--time-limit", str(args.minutes), "--no-progress",
-           "--steps", str(args.steps), "--batch-size", "64", "--checkpoint-every", str(every), "--keep-every", str(keep),
-           "--train-per-category", str(args.train_per_category), "--heldout-per-category", str(args.heldout_per_category), "--kinds", "2d,3d",
-           *MODEL]
+           "--steps", str(args.steps), "--batch-size", "64", "--checkpoint-every", str(every),
+           "--keep-every", str(keep),
+           "--train-per-category", str(args.train_per_category),
+           "--heldout-per-category", str(args.heldout_per_category), "--kinds", "2d,3d", *MODEL]
     if (args.out / "checkpoint.pt").is_file():
         cmd.append("--resume")
     return cmd

@@ -69,15 +69,15 @@ def test_jacobians_of_identity_and_affine_maps():
     np.testing.assert_allclose(J, np.broadcast_to(A @ P, J.shape), atol=1e-12)
 
 
-
 def test_flatten_and_unflatten_jacobians_are_inverse_layouts():
     from apap_mi.geometry import flatten_jacobians, unflatten_jacobians
 
     m = sphere_mesh(1)
     G = grad(m.V, m.F)
-    J = jacobians(G, m.V + 0.1 * np.random.default_rng(0).normal(size=m.V.shape))
+    V = m.V + 0.1 * np.random.default_rng(0).normal(size=m.V.shape)
+    J = jacobians(G, V)
     np.testing.assert_array_equal(unflatten_jacobians(flatten_jacobians(J)), J)
-    np.testing.assert_array_equal(flatten_jacobians(J), G @ (m.V + 0.1 * np.random.default_rng(0).normal(size=m.V.shape)))
+    np.testing.assert_array_equal(flatten_jacobians(J), G @ V)
     Jt = torch.as_tensor(J)
     assert torch.equal(unflatten_jacobians(flatten_jacobians(Jt)), Jt)
 
