@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from apap_mi.errors import ConfigError
-from apap_mi.options import INITS, LOOKS, PRIORS, STAGES
+from apap_mi.options import INITS, LOOKS, OPTIMIZERS, PRIORS, STAGES
 from apap_mi.presets import FIELDS as PRESET_FIELDS
 from apap_mi.presets import LORA_BACKGROUNDS, PRESET_NAMES, RIGS, default_preset, names_for, preset
 
@@ -19,7 +19,7 @@ if TYPE_CHECKING:  # only for annotations: `apap-mi CMD --help` builds its flags
 
 
 CHOICES = {"prior": PRIORS, "preset": PRESET_NAMES, "init": INITS, "stages": STAGES, "look": LOOKS,
-           "dim": ("auto", "2d", "3d"), "rig": RIGS, "lora_background": LORA_BACKGROUNDS}
+           "dim": ("auto", "2d", "3d"), "rig": RIGS, "lora_background": LORA_BACKGROUNDS, "optimizer_second": OPTIMIZERS}
 """The fields that take one of a fixed set of names (checked by ``validate``, offered by the CLI); a field
 whose default is None may also be None (filled by ``resolved``)."""
 
@@ -61,6 +61,12 @@ class DeformConfig:
     """Adam learning rate of the SecondStage; None -> from the preset (None there: ``lr``). Adam normalises each entry's step (at
     most about lr per iteration), so where L_h is flat the SDS gradient moves J by up to this much
     per iteration whatever w_sds is; w_sds only reweighs L_SDS where L_h also pulls."""
+    optimizer_second: str | None = None
+    """Update rule of the SecondStage on J: 'adam' (the paper's: each entry of J normalised by its own
+    gradient history, so every face moves by up to about lr_second per iteration) or 'uniform_adam'
+    (Large Steps, Nicolet et al. 2021: one normaliser for all of J, the largest; a face pushed a tenth
+    as hard moves a tenth as far, so SDS noise where L_h is flat moves J little; ``apap_mi.optim``);
+    None -> from the preset."""
     look: str = "unlit"
     """Look of the renders the prior sees: 'unlit' (the paper's: the texture or vertex colours, no
     shading) or 'shaded' (diffuse, a key light and a dim environment). Unlit, a 3D mesh with neither

@@ -32,6 +32,7 @@ from apap_mi.geometry.operators import flatten_jacobians, jacobians
 from apap_mi.geometry.poisson import PoissonSystem, RestrictedSolve
 from apap_mi.metrics import handle_error
 from apap_mi.options import TURNING_INITS
+from apap_mi.optim import make_optimizer
 
 
 
@@ -267,8 +268,7 @@ def _run_stage(run: _Run, stage: int, iterations: int, state: _State, sds_term) 
     config = run.config
     J = state.J.detach().clone().requires_grad_(True)
     lr = config.lr_second if stage == 2 and config.lr_second is not None else config.lr
-    # fused: one kernel per step instead of a dozen passes over J (the same update to float rounding)
-    opt = torch.optim.Adam([J], lr=lr, fused=J.device.type in ("cpu", "cuda"))
+    opt = make_optimizer(config.optimizer_second if stage == 2 else "adam", [J], lr)
     if state.optimizer is not None and state.stage == stage and state.iteration > 0:
         opt.load_state_dict(state.optimizer)
     start = state.iteration if state.stage == stage else 0

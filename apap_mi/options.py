@@ -11,3 +11,6 @@ STAGES = ("both", "first", "second")
 """Which stages of Alg. 1 run: both, FirstStage only (L_h only), SecondStage only."""
 LOOKS = ("unlit", "shaded")
 """Looks of the differentiable renders: texture/vertex colour only (the paper's), or diffuse shading."""
+OPTIMIZERS = ("adam", "uniform_adam")
+"""Update rules of the SecondStage on J (``apap_mi.optim``): Adam (the paper's), or Adam with one step
+normaliser for all of J (Large Steps, Nicolet et al. 2021), which moves weakly pushed faces less."""

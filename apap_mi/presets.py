@@ -64,6 +64,8 @@ class Preset:
     """(t, eps) draws averaged per SDS gradient (the paper: 1)."""
     smooth_length: float = 0.0
     """Large Steps smoothing length of the SecondStage gradient of J (the paper: 0, plain Adam)."""
+    optimizer_second: str = "adam"
+    """Update rule of the SecondStage on J (one of ``apap_mi.options.OPTIMIZERS``; the paper: Adam)."""
     trust_iou: float = 0.0
     """Trust region of the SecondStage around the L_h result, as a silhouette IoU (the paper: 0, none)."""
     skip_unknown: bool = False

@@ -109,6 +109,12 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # A decreasing timestep schedule on top of the embedded preset (t_max 0.5 falls to this at the end).
     Method("ours_anneal_0.25", "Ours (t_max 0.5 falling to 0.25)", overrides=(("sds_t_max_end", 0.25),)),
     Method("ours_anneal_0.1", "Ours (t_max 0.5 falling to 0.1)", overrides=(("sds_t_max_end", 0.1),)),
+    # Large Steps' uniform Adam in the SecondStage: one step normaliser for all of J, so faces that SDS
+    # pushes weakly (where L_h is flat) move proportionally less; it needs a larger lr than Adam.
+    Method("ours_uadam_1e-3", "Ours (uniform Adam, lr2 1e-3)",
+           overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3))),
+    Method("ours_uadam_3e-3", "Ours (uniform Adam, lr2 3e-3)",
+           overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 3e-3))),
     Method("ours_smooth_nolora", "Ours (as above, no LoRA)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05),
                       ("lora", False))),

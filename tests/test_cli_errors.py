@@ -142,6 +142,8 @@ CASES = [
      r"--sds-t-max-end must lie in \[0, 1\]"),
     ("t_max_end above t_max", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--sds-t-max-end", "0.8"], {},
      r"schedule only lowers t_max"),
+    ("unknown update rule", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--optimizer-second", "sgd"], {},
+     r"invalid choice: 'sgd'"),
     ("not an int", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--iters-first", "many"], {}, r"invalid int"),
     ("unknown prior", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--prior", "dalle"], {}, r"invalid choice"),
     ("--out is a file", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{a_file}"], {}, r"is a file"),

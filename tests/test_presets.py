@@ -65,6 +65,7 @@ def test_embedded_preset_is_the_papers_schedule_with_its_own_second_stage():
         assert (sd.sds_draws, sd.smooth_length, sd.trust_iou, sd.lr_second, sd.sds_t_max, sd.skip_unknown) == (
             1, 0.0, 0.0, None, None, False)
         assert sd.sds_t_max_end == paper.sds_t_max_end == ours.sds_t_max_end == 0.0  # uniform t (the schedule: tried, mixed)
+        assert sd.optimizer_second == paper.optimizer_second == "adam"  # the paper's update rule
     with pytest.raises(Exception, match="no settings for --prior sd"):
         DeformConfig(prior="sd", preset="embedded").validate()
 
