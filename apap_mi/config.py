@@ -91,6 +91,13 @@ class DeformConfig:
     applied to the SecondStage gradient of J on the face graph, (I + lambda L_F)^-1 with
     lambda = (length / h)^2 (``apap_mi.geometry.smoothing``); 0 -> off (the paper's plain Adam);
     None -> from the preset. Damps the SDS noise that Adam would otherwise turn into waviness."""
+    min_prior_gap: float | None = None
+    """Gate of the SecondStage: it runs only where the prior finds the FirstStage (L_h) result at least
+    this much less plausible than the source, as the relative gap of their denoising errors
+    (``Prior.denoising_error`` of renders from every view of the rig; ``apap_mi.trust.prior_gate``).
+    Where L_h alone already gives a shape the prior finds as plausible as the source, SDS has nothing
+    to correct and would only add noise, so the result is the L_h one (with a warning); 0 -> always
+    run (the paper); None -> from the preset."""
     trust_iou: float | None = None
     """Trust region of the SecondStage (``apap_mi.trust``) for objects the prior does not know (the
     embedded prior: an object name that matches none of its categories): the prior's change of J is
@@ -195,7 +202,7 @@ class DeformConfig:
             value = getattr(self, name)
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise ConfigError(f"{flag_name(name)} must be a positive number, got {value}")
-        for name in ("w_h", "w_sds", "region_radius", "smooth_length"):
+        for name in ("w_h", "w_sds", "region_radius", "smooth_length", "min_prior_gap"):
             value = getattr(self, name)
             if value is not None and not (value >= 0 and math.isfinite(value)):
                 raise ConfigError(f"{flag_name(name)} must be a finite number >= 0, got {value}")

@@ -64,8 +64,9 @@ class Result:
     handle_error_before: float
     handle_error_after: float
     trust: dict | None = None
-    """The SecondStage's trust region (``apap_mi.trust``: alpha kept, IoUs), or why the SecondStage was
-    skipped (``skip_unknown``); None when neither applies."""
+    """The SecondStage's safeguards (``apap_mi.trust``): the trust region (alpha kept, IoUs) and, under
+    'gate', the gate's errors; or why the SecondStage was skipped (``skip_unknown``, or the gate); None
+    when none applies."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -458,8 +459,13 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     frames = outputs.FrameRecorder(out / "frames", pictures) if out is not None and config.frame_every else None
     run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress, on_iteration,
                smoother=build_smoother(problem, config))
-    optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None)
+    gated = optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None,
+                     gate=None if skipped else make_gate(problem, config, renderer, prior))
+    if gated is not None and gated["skipped_second_stage"]:
+        skipped = gated
     trust = skipped or apply_trust_region(problem, config, state, renderer, prior)
+    if gated is not None and not gated["skipped_second_stage"]:
+        trust = {**(trust or {}), "gate": gated}
     result = _result(problem, config, state, trust)
     if out is not None:
         sds = dataclasses.asdict(prior.sds) if config.runs_second_stage else None
@@ -514,6 +520,10 @@ def configured_prior(config: DeformConfig, prior=None):
                               f"{config.sds_draws} needs the embedded prior (--prior tiny)")
         prior = copy.copy(prior)
         prior.sds = dataclasses.replace(prior.sds, draws=config.sds_draws)
+    if config.min_prior_gap and not prior.has_denoising_error:
+        raise DeformError(f"prior {prior.name!r} cannot score how plausible a render is, which the SecondStage's gate "
+                          f"(--min-prior-gap {config.min_prior_gap}) needs; use --min-prior-gap 0 or the embedded "
+                          "prior (--prior tiny)")
     lora = getattr(prior, "lora", None)  # the training settings of a prior with instance adaptation
     if config.adapts and lora is not None and lora.background != config.lora_background:
         prior = copy.copy(prior)
@@ -614,16 +624,56 @@ def initial_state(problem: Problem, config: DeformConfig) -> _State:
     return _State(J=J_init, stage=1 if config.optimises_first_stage else 2, iteration=0, optimizer=None)
 
 
-def optimise(run: _Run, state: _State, sds_term) -> None:
-    """The FirstStage (L_h) and the SecondStage (L_h + L_SDS) from wherever ``state`` stands."""
+def optimise(run: _Run, state: _State, sds_term, gate=None) -> dict | None:
+    """The FirstStage (L_h) and the SecondStage (L_h + L_SDS) from wherever ``state`` stands.
+
+    ``gate(J_first)`` (see :func:`make_gate`), where given, decides before the SecondStage's first
+    iteration whether it runs; returns its report (None without a gate)."""
     if state.stage == 1:
         _run_stage(run, 1, run.config.iters_first, state, None)
         state.stage, state.iteration, state.optimizer = 2, 0, None
+    decision = None
     if sds_term is not None and state.stage == 2:
-        run.problem.system.switch_to_fast_solves()  # two full solves per iteration from here on
         if state.J_first is None:
             state.J_first = state.J.detach().clone()
+        if gate is not None and state.iteration == 0:
+            decision = gate(state.J_first)
+            if not decision["runs_second_stage"]:
+                return decision
+        run.problem.system.switch_to_fast_solves()  # two full solves per iteration from here on
         _run_stage(run, 2, run.config.iters_second, state, sds_term)
+    return decision
+
+
+def make_gate(problem: Problem, config: DeformConfig, renderer, prior, backgrounds: int = 4, seed: int = 0):
+    """The SecondStage's gate (``config.min_prior_gap``; :func:`apap_mi.trust.prior_gate`), or None when off.
+
+    The prior's denoising error of the source and of the L_h result, each rendered from every view of
+    the rig over the same ``backgrounds`` random colours and scored with the same noise (a generator
+    seeded alike for both), so that their difference is the shapes' and not the draws'."""
+    if not config.runs_second_stage or not config.min_prior_gap or renderer is None:
+        return None
+    from apap_mi.trust import prior_gate
+
+    def error(V: torch.Tensor) -> float:
+        gen = torch.Generator().manual_seed(seed)
+        colours = torch.rand(backgrounds, 3, generator=gen)
+        with torch.no_grad():
+            Vf = V.detach().float()
+            images = [renderer(Vf, view=v, seed=0, background=c.to(Vf.device), need_mask=False)[0].permute(2, 0, 1)
+                      for v in range(renderer.num_views) for c in colours]
+            return float(prior.denoising_error(torch.stack(images).to(config.device), generator=gen))
+
+    def gate(J_first: torch.Tensor) -> dict:
+        with torch.no_grad():
+            V_first = problem.system.solve(J_first, problem.T_a)
+        source = torch.as_tensor(problem.mesh.V, dtype=V_first.dtype, device=V_first.device)
+        result = prior_gate(error(source), error(V_first), config.min_prior_gap)
+        if not result.runs_second_stage:
+            warnings.warn(result.message(problem.mesh.name), stacklevel=4)
+        return {"applied": True, "skipped_second_stage": not result.runs_second_stage, **result.to_dict()}
+
+    return gate
 
 
 def apply_trust_region(problem: Problem, config: DeformConfig, state: _State, renderer, prior) -> dict | None:

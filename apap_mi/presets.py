@@ -66,6 +66,9 @@ class Preset:
     """Large Steps smoothing length of the SecondStage gradient of J (the paper: 0, plain Adam)."""
     optimizer_second: str = "adam"
     """Update rule of the SecondStage on J (one of ``apap_mi.options.OPTIMIZERS``; the paper: Adam)."""
+    min_prior_gap: float = 0.0
+    """Run the SecondStage only where the prior finds the L_h result this much less plausible than the
+    source (relative denoising error; the paper: 0, always)."""
     trust_iou: float = 0.0
     """Trust region of the SecondStage around the L_h result, as a silhouette IoU (the paper: 0, none)."""
     skip_unknown: bool = False

@@ -18,6 +18,7 @@ held back, and alpha = 0 means that the result is the L_h-only deformation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Callable
 
@@ -91,3 +92,47 @@ def trust_region(V1: np.ndarray, V2: np.ndarray, silhouettes: Silhouettes, min_i
         else:
             hi = mid
     return TrustResult(lo, iou_lo, full, min_iou)
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """Whether the SecondStage has something to correct: the prior's view of the L_h result and the source."""
+
+    error_source: float
+    """The prior's denoising error of the source's renders (``Prior.denoising_error``)."""
+    error_first: float
+    """The same for the FirstStage (L_h-only) result."""
+    min_gap: float
+    """The threshold on the relative gap."""
+
+    @property
+    def gap(self) -> float:
+        """(error_first - error_source) / error_source: how much less plausible the L_h result looks."""
+        return (self.error_first - self.error_source) / self.error_source
+
+    @property
+    def runs_second_stage(self) -> bool:
+        return self.gap >= self.min_gap
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "gap": self.gap, "runs_second_stage": self.runs_second_stage}
+
+    def message(self, mesh_name: str) -> str:
+        return (f"the prior finds the L_h result of '{mesh_name}' about as plausible as the source (denoising "
+                f"error {self.gap:+.1%} against it, under the {self.min_gap:.0%} that calls for a correction), so "
+                "the SecondStage was skipped and the result is the L_h one; --min-prior-gap 0 runs it anyway")
+
+
+def prior_gate(error_source: float, error_first: float, min_gap: float) -> GateResult:
+    """Run the SecondStage only where the prior finds the L_h result at least ``min_gap`` (relative) less
+    plausible than the source.
+
+    The source is the user's own shape, plausible by definition; an L_h result that the prior scores as
+    well leaves SDS nothing to correct, only noise to add (APAP-Synth validation edits:
+    ``experiments/results/gate_validation.md``).
+    """
+    if not (error_source > 0 and math.isfinite(error_source) and math.isfinite(error_first)):
+        raise ValueError(f"denoising errors must be finite and the source's positive, got {error_source}, {error_first}")
+    if not min_gap >= 0:
+        raise ValueError(f"min_gap must be >= 0, got {min_gap}")
+    return GateResult(float(error_source), float(error_first), float(min_gap))

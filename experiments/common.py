@@ -115,6 +115,9 @@ METHODS: dict[str, Method] = {m.key: m for m in (
            overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3))),
     Method("ours_uadam_3e-3", "Ours (uniform Adam, lr2 3e-3)",
            overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 3e-3))),
+    # ... and the gate: no SecondStage where the prior finds the L_h result within 10% as plausible as the source.
+    Method("ours_uadam_gate", "Ours (uniform Adam, lr2 1e-3, gate 0.1)",
+           overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3), ("min_prior_gap", 0.1))),
     Method("ours_smooth_nolora", "Ours (as above, no LoRA)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05),
                       ("lora", False))),

@@ -144,6 +144,8 @@ CASES = [
      r"schedule only lowers t_max"),
     ("unknown update rule", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--optimizer-second", "sgd"], {},
      r"invalid choice: 'sgd'"),
+    ("negative gate", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--min-prior-gap", "-0.1"], {},
+     r"--min-prior-gap must be a finite number >= 0"),
     ("not an int", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--iters-first", "many"], {}, r"invalid int"),
     ("unknown prior", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--prior", "dalle"], {}, r"invalid choice"),
     ("--out is a file", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{a_file}"], {}, r"is a file"),

@@ -139,3 +139,102 @@ def Edit_for(m):
     from apap_mi.edit import Edit
 
     return Edit([len(m.V) - 1], m.V[[-1]] + [0, 0.05, 0], [0], m.V[[0]])
+
+
+# ----------------------------------------------------------------------------------------------
+# The gate: no SecondStage where the prior finds the L_h result as plausible as the source
+
+
+def test_prior_gate_is_the_relative_gap_of_the_errors():
+    from apap_mi.trust import prior_gate
+
+    g = prior_gate(0.020, 0.023, 0.1)
+    assert g.gap == pytest.approx(0.15) and g.runs_second_stage
+    assert not prior_gate(0.020, 0.021, 0.1).runs_second_stage  # +5%: nothing to correct
+    assert not prior_gate(0.030, 0.020, 0.1).runs_second_stage  # the L_h result looks better than the source
+    assert prior_gate(0.020, 0.020, 0.0).runs_second_stage  # threshold 0: always
+    for bad in ((0.0, 0.1, 0.1), (float("nan"), 0.1, 0.1), (0.1, 0.1, -0.5)):
+        with pytest.raises(ValueError):
+            prior_gate(*bad)
+
+
+def test_denoising_error_ranks_a_family_render_above_its_scrambled_pixels():
+    """The shipped prior's denoising error: the same for the same generator state (common random numbers),
+    lower for a render of a table than for the same pixels shuffled (measured on the shipped weights)."""
+    from apap_mi.prior.tiny import TinyPrior
+    from apap_mi.render import Renderer
+    from apap_mi.synth import family
+
+    mesh = family("table").build(family("table").sample(5), remesh=False)
+    image = Renderer(mesh, views="2d", resolution=96, spp=2)(torch.as_tensor(mesh.V, dtype=torch.float32),
+                                                              background=(0.5, 0.6, 0.7), need_mask=False)[0]
+    image = image.permute(2, 0, 1)[None]
+    shuffled = image.flatten(2)[..., torch.randperm(96 * 96, generator=torch.Generator().manual_seed(0))].view_as(image)
+    prior = TinyPrior(category="table")
+    error = lambda x: float(prior.denoising_error(x, generator=torch.Generator().manual_seed(0)))  # noqa: E731
+    assert error(image) == error(image)
+    assert error(image) < 0.8 * error(shuffled)
+
+
+def test_denoising_error_ignores_the_instance_adapter():
+    """The gate asks the family model, not the source's adapter: a LoRA whose B is not zero changes the
+    UNet's prediction (negative control) but not the denoising error."""
+    from apap_mi.prior import lora as lora_lib
+    from test_deform import _tiny_prior
+
+    prior = _tiny_prior()
+    x = torch.rand(2, 3, 16, 16, generator=torch.Generator().manual_seed(1))
+    before = float(prior.denoising_error(x, generator=torch.Generator().manual_seed(0)))
+    lora_lib.inject_lora(prior.unet, rank=2, target_modules=prior.lora.target_modules, generator=torch.Generator().manual_seed(0))
+    for p in lora_lib.lora_parameters(prior.unet):
+        p.data.normal_(0, 0.5, generator=torch.Generator().manual_seed(2))
+    t, labels = torch.tensor([100, 100]), torch.tensor([0, 0])
+    with torch.no_grad():
+        adapted = prior.unet(x, t, class_labels=labels).sample
+        with lora_lib.adapters_disabled(prior.unet):
+            plain = prior.unet(x, t, class_labels=labels).sample
+    assert not torch.allclose(adapted, plain)
+    assert float(prior.denoising_error(x, generator=torch.Generator().manual_seed(0))) == pytest.approx(before, rel=1e-6)
+    with torch.no_grad():  # the adapter is back on afterwards
+        assert torch.equal(prior.unet(x, t, class_labels=labels).sample, adapted)
+
+
+@pytest.mark.parametrize("errors, runs", [((1.0, 1.0), False), ((1.0, 1.5), True)])
+def test_deform_skips_the_second_stage_where_the_gate_finds_nothing_to_correct(errors, runs):
+    """Alg. 1's wiring: the gate scores the source, then the L_h result; a gap under min_prior_gap skips the
+    SecondStage with a warning (the result is the L_h one, the report says why), a larger one runs it."""
+    import warnings
+
+    from apap_mi.deform import deform
+    from apap_mi.edit import Edit
+    from test_deform import _tiny_prior
+
+    m = grid_mesh(6, jitter=0.2)
+    e = Edit([40], m.V[[40]] + [0.0, 0.1, 0.0], [3], m.V[[3]])
+    prior = _tiny_prior()
+    calls = []
+
+    def denoising_error(images, timesteps=24, generator=None):
+        calls.append(images.shape)
+        return torch.tensor(errors[len(calls) - 1])
+
+    prior.denoising_error = denoising_error
+    cfg = DeformConfig(iters_first=5, iters_second=4, lora=False, resolution=24, spp=1, min_prior_gap=0.1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = deform(m, e, cfg, prior=prior, progress=False)
+    assert len(calls) == 2 and calls[0][0] == 4  # one view of the 2D rig over 4 backgrounds
+    assert r.history["stage"].count(2) == (4 if runs else 0)
+    skipped = any("SecondStage was skipped" in str(w.message) for w in caught)
+    assert skipped != runs
+    gate = r.trust if not runs else r.trust["gate"]
+    assert gate["applied"] and gate["gap"] == pytest.approx(errors[1] / errors[0] - 1) and gate["skipped_second_stage"] != runs
+
+
+def test_a_gate_on_a_prior_that_cannot_score_is_refused_before_anything_runs():
+    from apap_mi.deform import DeformError, configured_prior
+    from apap_mi.prior.base import NoPrior
+
+    with pytest.raises(DeformError, match="--min-prior-gap 0"):
+        configured_prior(DeformConfig(prior="tiny", min_prior_gap=0.1), prior=NoPrior())
+    assert configured_prior(DeformConfig(prior="tiny", min_prior_gap=0.0), prior=NoPrior()) is not None

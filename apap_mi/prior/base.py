@@ -109,6 +109,12 @@ class Prior(abc.ABC):
         ``progress`` in [0, 1] is how far the SecondStage has come; it matters only with a timestep
         schedule (``sds.t_max_end``)."""
 
+    def denoising_error(self, images: torch.Tensor, timesteps: int = 24,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+        """Scalar: how unlikely the prior finds (B, 3, H, W) images in [0, 1] (lower: more plausible), for
+        the SecondStage's gate (``DeformConfig.min_prior_gap``); the embedded prior implements it."""
+        raise NotImplementedError(f"prior '{self.name}' has no denoising error; use --min-prior-gap 0")
+
     def finetune(
         self,
         images: torch.Tensor,
@@ -131,6 +137,10 @@ class Prior(abc.ABC):
         """Load an adapter folder (:mod:`apap_mi.prior.adapters`); its metadata.json names the instance
         unless ``object_name`` (a name the user gave) does."""
         raise NotImplementedError(f"{type(self).__name__} has no adapter to load")
+
+    @property
+    def has_denoising_error(self) -> bool:
+        return type(self).denoising_error is not Prior.denoising_error
 
     @property
     def supports_finetune(self) -> bool:

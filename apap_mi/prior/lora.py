@@ -21,6 +21,8 @@ checkpoints were saved with, and ``pytorch_lora_weights.bin``.
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -143,6 +145,21 @@ def inject_lora(
 
 def has_lora(model: torch.nn.Module) -> bool:
     return any(".lora_A." in name for name, _ in model.named_parameters())
+
+
+@contextlib.contextmanager
+def adapters_disabled(model: torch.nn.Module):
+    """Within the block, ``model`` computes as without its LoRA layers (peft's switch; the weights stay)."""
+    from peft.tuners.tuners_utils import BaseTunerLayer
+
+    layers = [m for m in model.modules() if isinstance(m, BaseTunerLayer) and not m.disable_adapters]
+    for m in layers:
+        m.enable_adapters(False)
+    try:
+        yield model
+    finally:
+        for m in layers:
+            m.enable_adapters(True)
 
 
 def lora_parameters(model: torch.nn.Module) -> list[torch.nn.Parameter]:
