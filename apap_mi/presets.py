@@ -103,8 +103,13 @@ _TINY_OFFICIAL = "the released code's schedule (see the sd rows); renders at twi
 # results less like the source by an independent measure even inside the trust region (outside_family.md),
 # so it skips them: the result is the L_h one; --no-skip-unknown runs it there, held back by the trust region.
 _EMBEDDED = dict(sds_t_max=0.5, lr_second=3e-4, sds_draws=2, smooth_length=0.05, trust_iou=0.9, skip_unknown=True)
+# In 2D, Large Steps' uniform Adam (one step normaliser for all of J: weakly pushed faces move less) at
+# lr 1e-3, and the gate: no SecondStage where the prior finds the L_h result within 10% as plausible as
+# the source (gate_validation.md: 8 validation edits; the 3D rows keep Adam until validated there).
+_EMBEDDED_2D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, min_prior_gap=0.1)
 _EMBEDDED_SOURCE = ("paper's schedule; SecondStage chosen on APAP-Synth validation edits (experiments/results/"
-                    "sds_strength.md, levers_validation.md); trust region: the IoU bar of outside_family.md")
+                    "sds_strength.md, levers_validation.md, gate_validation.md); trust region: the IoU bar of "
+                    "outside_family.md")
 
 PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "sd", "2d"): Preset(resolution=512, **_PAPER_2D),
@@ -112,7 +117,7 @@ PRESETS: dict[tuple[str, str, str], Preset] = {
     # a 48 px model gets 96 px renders, resized down with antialiasing (a CPU preset)
     ("paper", "tiny", "2d"): Preset(resolution=None, source=_TINY, **_PAPER_2D),
     ("paper", "tiny", "3d"): Preset(resolution=None, source=_TINY, **_PAPER_3D),
-    ("embedded", "tiny", "2d"): Preset(resolution=None, source=_EMBEDDED_SOURCE, **_EMBEDDED, **_PAPER_2D),
+    ("embedded", "tiny", "2d"): Preset(resolution=None, source=_EMBEDDED_SOURCE, **_EMBEDDED_2D, **_PAPER_2D),
     ("embedded", "tiny", "3d"): Preset(resolution=None, source=_EMBEDDED_SOURCE, **_EMBEDDED, **_PAPER_3D),
     # L_h only: no prior, no SecondStage; 256 px pictures
     ("paper", "none", "2d"): Preset(resolution=256, source="paper's FirstStage", **_PAPER_2D),

@@ -87,6 +87,10 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("arap_init", "Ours (ARAP init.)", overrides=(("init", "arap"),)),
     Method("poisson_init", "Ours (Poisson init.)", overrides=(("init", "poisson"),)),
     Method("ours", "Ours"),
+    # The embedded 2D preset before uniform Adam and the gate (gate_validation.md), pinned: its runs were
+    # moved here from "ours" when the preset changed.
+    Method("ours_embedded_v1", "Ours (embedded preset v1: Adam, lr2 3e-4, no gate)",
+           overrides=(("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0))),
     # The embedded prior on an object it has no category for, run anyway (its default skips the SecondStage
     # there): the trust region holds its change back (experiments/results/outside_family.md).
     Method("ours_no_skip", "Ours (--no-skip-unknown: trust region)", overrides=(("skip_unknown", False),)),
