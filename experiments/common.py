@@ -89,7 +89,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours", "Ours"),
     # The embedded 2D preset before uniform Adam and the gate (gate_validation.md), pinned: its runs were
     # moved here from "ours" when the preset changed.
-    Method("ours_embedded_v1", "Ours (embedded preset v1: Adam, lr2 3e-4, no gate)",
+    Method("ours_embedded_v1", "Ours v1 (Adam, lr2 3e-4)",
            overrides=(("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0))),
     # The embedded prior on an object it has no category for, run anyway (its default skips the SecondStage
     # there): the trust region holds its change back (experiments/results/outside_family.md).
@@ -115,12 +115,12 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours_anneal_0.1", "Ours (t_max 0.5 falling to 0.1)", overrides=(("sds_t_max_end", 0.1),)),
     # Large Steps' uniform Adam in the SecondStage: one step normaliser for all of J, so faces that SDS
     # pushes weakly (where L_h is flat) move proportionally less; it needs a larger lr than Adam.
-    Method("ours_uadam_1e-3", "Ours (uniform Adam, lr2 1e-3)",
+    Method("ours_uadam_1e-3", "Ours (uniform Adam 1e-3)",
            overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3))),
-    Method("ours_uadam_3e-3", "Ours (uniform Adam, lr2 3e-3)",
+    Method("ours_uadam_3e-3", "Ours (uniform Adam 3e-3)",
            overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 3e-3))),
     # ... and the gate: no SecondStage where the prior finds the L_h result within 10% as plausible as the source.
-    Method("ours_uadam_gate", "Ours (uniform Adam, lr2 1e-3, gate 0.1)",
+    Method("ours_uadam_gate", "Ours (uniform Adam + gate)",
            overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3), ("min_prior_gap", 0.1))),
     Method("ours_smooth_nolora", "Ours (as above, no LoRA)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05),
