@@ -112,8 +112,8 @@ def test_second_stage_gradient_reaches_J_and_L_h_stays_bounded():
     L = term(system.solve(J), 0, torch.Generator().manual_seed(0), _Timer())
     L.backward()
     assert torch.isfinite(J.grad).all() and J.grad.abs().max() > 0
-    r = deform(m, e, DeformConfig(iters_first=30, iters_second=30, lora=False, resolution=32, spp=1), prior=prior,
-               progress=False)
+    r = deform(m, e, DeformConfig(iters_first=30, iters_second=30, lora=False, resolution=32, spp=1, min_prior_gap=0.0),
+               prior=prior, progress=False)  # the gate off: this is about the SecondStage itself
     h = np.asarray(r.history["L_h"])
     assert h[30:].max() < 10 * h[0]
 
