@@ -96,8 +96,9 @@ class DeformConfig:
     this much less plausible than the source, as the relative gap of their denoising errors
     (``Prior.denoising_error`` of renders from every view of the rig; ``apap_mi.trust.prior_gate``).
     Where L_h alone already gives a shape the prior finds as plausible as the source, SDS has nothing
-    to correct and would only add noise, so the result is the L_h one (with a warning); 0 -> always
-    run (the paper); None -> from the preset."""
+    to correct and would only add noise, so the result is the L_h one (with a warning). It acts where
+    the prior knows the object (``Prior.knows_object``); 0 -> always run (the paper); None -> from
+    the preset."""
     trust_iou: float | None = None
     """Trust region of the SecondStage (``apap_mi.trust``) for objects the prior does not know (the
     embedded prior: an object name that matches none of its categories): the prior's change of J is

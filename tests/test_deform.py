@@ -226,7 +226,7 @@ def test_sds_t_max_end_lowers_the_sampled_timesteps_over_the_stage(monkeypatch, 
 def test_resume_reproduces_uninterrupted_run(inputs, monkeypatch):
     m, e, d = inputs
     cfg = DeformConfig(iters_first=6, iters_second=6, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0,
-                       picture_resolution=32, deterministic=True)
+                       picture_resolution=32, deterministic=True, min_prior_gap=0.0)
     full = deform(m, e, cfg, out_dir=d / "full", prior=_tiny_prior(), progress=False)
 
     import apap_mi.deform as D
@@ -280,7 +280,7 @@ def test_non_finite_loss_stops_with_checkpoint(inputs):
     prior = _tiny_prior()
     prior.__class__ = Exploding
     cfg = DeformConfig(iters_first=4, iters_second=4, lora=False, resolution=32, spp=1, checkpoint_every=2, frame_every=0,
-                       picture_resolution=32)
+                       picture_resolution=32, min_prior_gap=0.0)
     with pytest.raises(DeformError, match="NaN/Inf.*last good checkpoint"):
         deform(m, e, cfg, out_dir=d / "nan", prior=prior, progress=False)
     assert (d / "nan" / "state.pt").is_file() and not (d / "nan" / "report.json").exists()

@@ -253,11 +253,12 @@ def test_server_serves_the_page_and_clicks_become_picks(app):
 
 RUNS = {
     "L_h only": ({"prior": "none", "iters_first": "40"}, {}, ["--prior", "none", "--iters-first", "40"]),
-    # the grid is named as a category the prior knows, so its SecondStage runs (it skips unknown objects)
+    # the grid is named as a category the prior knows, so its SecondStage runs (it skips unknown objects), and
+    # the gate is off (a grid is no table, so the gate's reading of it means nothing)
     "embedded prior": ({"prior": "tiny", "iters_first": "3", "iters_second": "3", "lora": False},
-                       {"resolution": 32, "deterministic": True, "object_name": "table"},
+                       {"resolution": 32, "deterministic": True, "object_name": "table", "min_prior_gap": 0.0},
                        ["--prior", "tiny", "--iters-first", "3", "--iters-second", "3", "--no-lora", "--resolution", "32",
-                        "--deterministic", "--object", "table"]),
+                        "--deterministic", "--object", "table", "--min-prior-gap", "0"]),
 }
 
 
