@@ -462,10 +462,11 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     gated = optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None,
                      gate=None if skipped else make_gate(problem, config, renderer, prior))
     if gated is not None and gated["skipped_second_stage"]:
-        skipped = gated
-    trust = skipped or apply_trust_region(problem, config, state, renderer, prior)
-    if gated is not None and not gated["skipped_second_stage"]:
-        trust = {**(trust or {}), "gate": gated}
+        trust = gated  # J is the L_h result: nothing for the trust region to scale back
+    else:
+        trust = skipped or apply_trust_region(problem, config, state, renderer, prior)
+        if gated is not None:
+            trust = {**(trust or {}), "gate": gated}
     result = _result(problem, config, state, trust)
     if out is not None:
         sds = dataclasses.asdict(prior.sds) if config.runs_second_stage else None

@@ -22,7 +22,6 @@ checkpoints were saved with, and ``pytorch_lora_weights.bin``.
 from __future__ import annotations
 
 import contextlib
-
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
