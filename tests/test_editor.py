@@ -4,9 +4,11 @@ settings, and the viser server driven through viser's Python API (buttons presse
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 
@@ -386,22 +388,41 @@ def test_edit_help_loads_no_viser_or_torch():
     assert out.strip().splitlines()[-1] == "HEAVY []", out[-2000:]
 
 
-def test_edit_command_serves_until_ctrl_c(mesh_file, tmp_path):
+def _sigint_as_in_a_terminal() -> None:
+    """A test run started in the background of a shell (``make test &``) has SIGINT ignored, and a child
+    inherits that: Python then installs no KeyboardInterrupt handler. A terminal's Ctrl-C finds SIG_DFL."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "kill"])
+def test_edit_command_serves_until_ctrl_c(mesh_file, tmp_path, stop):
+    # The output is read on a thread all along, so a full pipe cannot block the editor; if it does not stop,
+    # SIGABRT makes faulthandler print every thread's stack into that output, which the failure shows.
+    env = dict(os.environ, PYTHONFAULTHANDLER="1")
     proc = subprocess.Popen([sys.executable, "-m", "apap_mi.cli", "edit", str(mesh_file), "--port", "0",
-                             "--out", str(tmp_path / "ed")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                             "--out", str(tmp_path / "ed")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=env, preexec_fn=_sigint_as_in_a_terminal if stop == signal.SIGINT else None)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
+    reader.start()
     try:
-        lines = []
         end = time.time() + 60
-        while time.time() < end and not (lines and lines[-1].startswith("[apap-mi] editor at")):
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-        assert lines and lines[-1].startswith("[apap-mi] editor at http://127.0.0.1:"), "".join(lines)
-        url = lines[-1].split()[3]
+        while time.time() < end and proc.poll() is None and not any(l.startswith("[apap-mi] editor at") for l in lines):
+            time.sleep(0.2)
+        assert any(l.startswith("[apap-mi] editor at http://127.0.0.1:") for l in lines), "".join(lines)
+        url = next(l for l in lines if l.startswith("[apap-mi] editor at")).split()[3]
         assert urllib.request.urlopen(url, timeout=10).status == 200
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(90) == 0  # a loaded machine (a parallel test run) can take tens of seconds to shut down
+        proc.send_signal(stop)
+        try:
+            code = proc.wait(90)  # a loaded machine (a parallel test run) can take tens of seconds to shut down
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            proc.wait(30)
+            reader.join(10)
+            pytest.fail(f"the editor did not stop within 90 s of {stop.name}; its output and stacks:\n" + "".join(lines))
+        reader.join(10)
+        assert code == 0, "".join(lines)
+        assert "[apap-mi] editor stopped" in "".join(lines)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -6,6 +6,7 @@ edit.json. Binds to 127.0.0.1 by default: on a remote machine, forward the port
 from __future__ import annotations
 
 import argparse
+import signal
 from pathlib import Path
 
 from apap_mi.commands.deform import add_config_arguments, config_from_args, given_config_fields
@@ -37,6 +38,9 @@ def run(args: argparse.Namespace) -> int:
     from apap_mi.editor.app import EditorApp  # viser: only once the inputs are known to be good
 
     app = EditorApp(args.mesh, args.edit, args.out, host=args.host, port=args.port, overrides=overrides)
+    # SIGTERM (`kill PID`) stops it as Ctrl-C does: a run in progress is left resumable. An editor started
+    # in the background of a script has SIGINT ignored (the shell's rule), and this is how it is stopped.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     print(f"[apap-mi] editor at {app.url} (output folder {app.out}); Ctrl-C to stop", flush=True)
     try:
         while True:
@@ -45,4 +49,10 @@ def run(args: argparse.Namespace) -> int:
         print("\n[apap-mi] stopping the editor")
     finally:
         app.stop()
+        signal.signal(signal.SIGTERM, previous)
+    print("[apap-mi] editor stopped", flush=True)
     return 0
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
