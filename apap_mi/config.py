@@ -235,9 +235,8 @@ class DeformConfig:
         """
         self.validate()
         dim = ("2d" if mesh.is_planar else "3d") if self.dim == "auto" else self.dim
-        name = self.preset if self.preset is not None else default_preset(self.prior)
-        p = preset(self.prior, dim, name)
-        filled = {name: getattr(self, name) if getattr(self, name) is not None else getattr(p, name) for name in PRESET_FIELDS}
+        filled = self.preset_values(dim)
+        name = filled.pop("preset")
         size = getattr(prior, "image_size", None) if prior is not None else None
         if filled["resolution"] is None and size:
             filled["resolution"] = 2 * size
@@ -252,6 +251,14 @@ class DeformConfig:
             variant=self.variant or ("cuda_ad_rgb" if device.startswith("cuda") else "llvm_ad_rgb"),
             object_name=self.object_name or adapter_object_name or mesh.object_name or mesh.name,
         )
+
+    def preset_values(self, dim: str) -> dict:
+        """``{"preset": name, field: value}`` for every field of :data:`apap_mi.presets.FIELDS`: the given
+        value, else the (preset, prior, ``dim``) row's; the preset being ``self.preset`` or the prior's default."""
+        name = self.preset if self.preset is not None else default_preset(self.prior)
+        p = preset(self.prior, dim, name)
+        return {"preset": name, **{f: getattr(self, f) if getattr(self, f) is not None else getattr(p, f)
+                                   for f in PRESET_FIELDS}}
 
     @property
     def runs_second_stage(self) -> bool:

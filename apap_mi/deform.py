@@ -349,19 +349,19 @@ def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, t
     return V, float(L_h.detach()), float(L_sds.detach())
 
 
-def sds_with_t_max(sds, t_max: float):
-    """The prior's SDS settings with the timestep range capped at ``t_max``."""
-    if not sds.t_min < t_max:
-        raise DeformError(f"sds_t_max {t_max} must exceed the prior's t_min {sds.t_min}")
-    return dataclasses.replace(sds, t_max=t_max)
-
-
-def sds_with_t_max_end(sds, t_max_end: float):
-    """The prior's SDS settings with a decreasing schedule: t_max falls linearly to ``t_max_end``."""
-    if not sds.t_min < t_max_end <= sds.t_max:
-        raise DeformError(f"sds_t_max_end {t_max_end} must lie in (t_min, t_max] = ({sds.t_min}, {sds.t_max}] "
-                          "of the prior's SDS range: the schedule only lowers t_max")
-    return dataclasses.replace(sds, t_max_end=t_max_end)
+def sds_timesteps(sds, t_max: float | None = None, t_max_end: float = 0.0):
+    """The prior's SDS settings with the timestep range capped at ``t_max`` (None: the prior's own) and,
+    where ``t_max_end`` is not 0, a decreasing schedule: t_max falls linearly to ``t_max_end``."""
+    if t_max is not None:
+        if not sds.t_min < t_max:
+            raise DeformError(f"sds_t_max {t_max} must exceed the prior's t_min {sds.t_min}")
+        sds = dataclasses.replace(sds, t_max=t_max)
+    if t_max_end:
+        if not sds.t_min < t_max_end <= sds.t_max:
+            raise DeformError(f"sds_t_max_end {t_max_end} must lie in (t_min, t_max] = ({sds.t_min}, {sds.t_max}] "
+                              "of the prior's SDS range: the schedule only lowers t_max")
+        sds = dataclasses.replace(sds, t_max_end=t_max_end)
+    return sds
 
 
 def remap_edit(edit: Edit, old_to_new: np.ndarray) -> Edit:
@@ -509,12 +509,9 @@ def configured_prior(config: DeformConfig, prior=None):
         from apap_mi.prior.factory import load_prior
 
         prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
-    if config.sds_t_max is not None:
+    if config.sds_t_max is not None or config.sds_t_max_end:
         prior = copy.copy(prior)
-        prior.sds = sds_with_t_max(prior.sds, config.sds_t_max)
-    if config.sds_t_max_end:
-        prior = copy.copy(prior)
-        prior.sds = sds_with_t_max_end(prior.sds, config.sds_t_max_end)
+        prior.sds = sds_timesteps(prior.sds, config.sds_t_max, config.sds_t_max_end)
     if config.sds_draws is not None and config.sds_draws != prior.sds.draws:
         if config.sds_draws > 1 and not prior.batched_draws:
             raise DeformError(f"prior {prior.name!r} draws one (t, eps) per SDS gradient; --sds-draws "
@@ -629,7 +626,9 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> dict | None:
     """The FirstStage (L_h) and the SecondStage (L_h + L_SDS) from wherever ``state`` stands.
 
     ``gate(J_first)`` (see :func:`make_gate`), where given, decides before the SecondStage's first
-    iteration whether it runs; returns its report (None without a gate)."""
+    iteration whether it runs; returns its report (None without a gate). A run resumed within the
+    SecondStage had been let through: the gate is scored again for the report (the same renders and
+    noise, so the same numbers)."""
     if state.stage == 1:
         _run_stage(run, 1, run.config.iters_first, state, None)
         state.stage, state.iteration, state.optimizer = 2, 0, None
@@ -637,9 +636,9 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> dict | None:
     if sds_term is not None and state.stage == 2:
         if state.J_first is None:
             state.J_first = state.J.detach().clone()
-        if gate is not None and state.iteration == 0:
-            decision = gate(state.J_first)
-            if not decision["runs_second_stage"]:
+        if gate is not None:
+            decision = gate(state.J_first, warn=state.iteration == 0)
+            if state.iteration == 0 and not decision["runs_second_stage"]:
                 return decision
         run.problem.system.switch_to_fast_solves()  # two full solves per iteration from here on
         _run_stage(run, 2, run.config.iters_second, state, sds_term)
@@ -660,24 +659,30 @@ def make_gate(problem: Problem, config: DeformConfig, renderer, prior, backgroun
     from apap_mi.trust import prior_gate
 
     def error(V: torch.Tensor) -> float:
-        gen = torch.Generator().manual_seed(seed)
-        colours = torch.rand(backgrounds, 3, generator=gen)
-        with torch.no_grad():
-            Vf = V.detach().float()
-            images = [renderer(Vf, view=v, seed=0, background=c.to(Vf.device), need_mask=False)[0].permute(2, 0, 1)
-                      for v in range(renderer.num_views) for c in colours]
-            return float(prior.denoising_error(torch.stack(images).to(config.device), generator=gen))
+        return gate_error(V, renderer, prior, config.device, backgrounds, seed)
 
-    def gate(J_first: torch.Tensor) -> dict:
+    def gate(J_first: torch.Tensor, warn: bool = True) -> dict:
         with torch.no_grad():
             V_first = problem.system.solve(J_first, problem.T_a)
         source = torch.as_tensor(problem.mesh.V, dtype=V_first.dtype, device=V_first.device)
         result = prior_gate(error(source), error(V_first), config.min_prior_gap)
-        if not result.runs_second_stage:
+        if warn and not result.runs_second_stage:
             warnings.warn(result.message(problem.mesh.name), stacklevel=4)
         return {"applied": True, "skipped_second_stage": not result.runs_second_stage, **result.to_dict()}
 
     return gate
+
+
+def gate_error(V: torch.Tensor, renderer, prior, device, backgrounds: int = 4, seed: int = 0) -> float:
+    """The gate's score of a shape: the prior's denoising error of its renders from every view of the rig
+    over ``backgrounds`` random colours, with a generator seeded by ``seed`` (the same noise for any V)."""
+    gen = torch.Generator().manual_seed(seed)
+    colours = torch.rand(backgrounds, 3, generator=gen)
+    with torch.no_grad():
+        Vf = torch.as_tensor(V).detach().float()
+        images = [renderer(Vf, view=v, seed=0, background=c.to(Vf.device), need_mask=False)[0].permute(2, 0, 1)
+                  for v in range(renderer.num_views) for c in colours]
+        return float(prior.denoising_error(torch.stack(images).to(device), generator=gen))
 
 
 def apply_trust_region(problem: Problem, config: DeformConfig, state: _State, renderer, prior) -> dict | None:

@@ -140,6 +140,9 @@ DEFAULT_PRESET: dict[str, str] = {"sd": "paper", "tiny": "embedded", "none": "pa
 FIELDS = tuple(f.name for f in fields(Preset) if f.name != "source")
 """The DeformConfig fields that a preset fills (each ``None`` in DeformConfig by default)."""
 
+FIRST_STAGE_FIELDS = ("iters_first", "region_handles", "region_anchors", "keep_planar")
+"""The preset fields that a run without a SecondStage (L_h only) depends on; the others shape the SecondStage."""
+
 
 def preset(prior: str, dim: str, name: str | None = None) -> Preset:
     """The defaults for ``prior`` ('sd', 'tiny', 'none') in ``dim`` ('2d', '3d') of preset ``name``

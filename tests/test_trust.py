@@ -229,6 +229,40 @@ def test_deform_skips_the_second_stage_where_the_gate_finds_nothing_to_correct(e
     assert skipped != runs
     gate = r.trust if not runs else r.trust["gate"]
     assert gate["applied"] and gate["gap"] == pytest.approx(errors[1] / errors[0] - 1) and gate["skipped_second_stage"] != runs
+    from apap_mi.commands.deform import gate_line
+
+    line = gate_line(r.trust)  # the CLI says the gate's number where it let the stage run (a skip warns)
+    assert (line is not None) == runs
+    if runs:
+        assert f"{gate['gap']:+.1%}" in line and "--min-prior-gap 0.1" in line
+
+
+def test_a_run_resumed_within_the_second_stage_reports_its_gate(tmp_path):
+    """The gate decides at the SecondStage's first iteration; a run stopped after it and resumed scores it
+    again for the report (the same numbers), and the resumed result is the uninterrupted one."""
+    from apap_mi.deform import StopRequested, deform
+    from apap_mi.edit import Edit
+    from test_deform import _tiny_prior
+
+    m = grid_mesh(6, jitter=0.2)
+    e = Edit([40], m.V[[40]] + [0.0, 0.1, 0.0], [3], m.V[[3]])
+    cfg = DeformConfig(iters_first=4, iters_second=4, lora=False, resolution=24, spp=1, min_prior_gap=1e-6,
+                       checkpoint_every=1, frame_every=0, picture_resolution=32)
+
+    def gated_prior():
+        prior = _tiny_prior()
+        errors = iter([0.01, 0.02] * 2)  # +100%: the SecondStage runs
+        prior.denoising_error = lambda images, timesteps=24, generator=None: torch.tensor(next(errors))
+        return prior
+
+    full = deform(m, e, cfg, prior=gated_prior(), progress=False)
+    with pytest.raises(StopRequested):
+        deform(m, e, cfg, out_dir=tmp_path / "run", prior=gated_prior(), progress=False,
+               on_iteration=lambda s, i, V: s == 2 and i == 2)
+    r = deform(m, e, cfg, out_dir=tmp_path / "run", resume=True, prior=gated_prior(), progress=False)
+    assert r.history["stage"].count(2) == 4
+    np.testing.assert_allclose(r.history["L_sds"], full.history["L_sds"], rtol=1e-5)
+    assert r.trust["gate"]["gap"] == pytest.approx(1.0) and not r.trust["gate"]["skipped_second_stage"]
 
 
 def test_a_gate_on_a_prior_that_cannot_score_is_refused_before_anything_runs():

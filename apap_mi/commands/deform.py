@@ -157,8 +157,20 @@ def run(args: argparse.Namespace, on_iteration=None) -> int:
             (args.out / COMMAND_FILE).unlink(missing_ok=True)
             _remove_if_empty(args.out)
         raise
+    line = gate_line(result.trust)
+    if line:
+        print(line)
     print(
         f"[apap-mi] handle error {result.handle_error_before:.4f} -> {result.handle_error_after:.4f} "
         f"(normalised units); wrote {args.out}/deformed.obj, report.json, summary.png"
     )
     return 0
+
+
+def gate_line(trust: dict | None) -> str | None:
+    """What the SecondStage's gate decided, where it let the stage run (a skip is already a warning)."""
+    gate = (trust or {}).get("gate")
+    if not gate or not gate.get("applied") or gate.get("skipped_second_stage"):
+        return None
+    return (f"[apap-mi] the SecondStage ran: the prior's denoising error of the L_h result is {gate['gap']:+.1%} "
+            f"against the source's (--min-prior-gap {gate['min_gap']:g})")
