@@ -11,7 +11,9 @@ APAP-Bench keypoint folder) times a list of *methods* (ARAP, APAP and its ablati
 
 so an interrupted batch resumes where it stopped, and two scripts with the same settings (Table 1 and
 the ablation grid) share their runs. The settings tag names the prior, its weights' fingerprint and
-the reduced iteration counts, so runs with other settings are never mixed up. Tasks run through
+the reduced iteration counts, so runs with other settings are never mixed up; a finished run whose
+``report.json`` shows other preset values than its method resolves to now (a changed row of
+``apap_mi.presets``) is moved to ``<method>.stale`` and run again. Tasks run through
 :func:`apap_mi.batch.execute`: one after another here, in N worker processes (``--jobs N``) or as Ray tasks
 (``--ray [auto|ADDRESS]``, each asking for ``--cpus/--gpus/--memory``), all methods of a task in a row,
 a lost worker's task tried again (``--retries``).
@@ -49,6 +51,8 @@ import numpy as np  # noqa: E402
 
 import apap_mi  # noqa: E402,F401  (selects libLLVM before anything imports drjit)
 from apap_mi.config import default_device  # noqa: E402
+from apap_mi.presets import FIELDS as PRESET_FIELDS  # noqa: E402
+from apap_mi.presets import FIRST_STAGE_FIELDS  # noqa: E402
 from apap_mi.presets import default_preset, describe, preset  # noqa: E402
 from apap_mi.synth.benchmark import BENCHMARK_SEED_START, BenchmarkEdit  # noqa: E402
 
@@ -79,6 +83,9 @@ class Method:
     """DeformConfig fields set for this method (the ablation switch)."""
 
 
+_V1 = (("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0))
+"""The 2D embedded preset's SecondStage before uniform Adam and the gate (v1)."""
+
 METHODS: dict[str, Method] = {m.key: m for m in (
     Method("arap", "ARAP", arap=True),
     Method("lh_only", "Ours (L_h only)", overrides=(("stages", "first"),)),
@@ -89,8 +96,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours", "Ours"),
     # The embedded 2D preset before uniform Adam and the gate (gate_validation.md), pinned: its runs were
     # moved here from "ours" when the preset changed.
-    Method("ours_embedded_v1", "Ours v1 (Adam, lr2 3e-4)",
-           overrides=(("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0))),
+    Method("ours_embedded_v1", "Ours v1 (Adam, lr2 3e-4)", overrides=_V1),
     # The embedded prior on an object it has no category for, run anyway (its default skips the SecondStage
     # there): the trust region holds its change back (experiments/results/outside_family.md).
     Method("ours_no_skip", "Ours (--no-skip-unknown: trust region)", overrides=(("skip_unknown", False),)),
@@ -98,21 +104,23 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours_paper", "Ours (paper's SecondStage)", overrides=(("preset", "paper"),)),
     # How strongly the SDS term acts (experiments/results/sds_strength.md): Adam normalises steps, so
     # the SecondStage learning rate bounds how far the prior moves J; w_sds only reweighs it against L_h.
-    Method("ours_lr2_3e-4", "Ours (SecondStage lr 3e-4)", overrides=(("lr_second", 3e-4),)),
-    Method("ours_lr2_1e-4", "Ours (SecondStage lr 1e-4)", overrides=(("lr_second", 1e-4),)),
-    Method("ours_wsds_0.3", "Ours (w_sds 0.3)", overrides=(("w_sds", 0.3),)),
+    # These changed the paper's SecondStage (the embedded prior's default then), so they pin preset "paper".
+    Method("ours_lr2_3e-4", "Ours (SecondStage lr 3e-4)", overrides=(("preset", "paper"), ("lr_second", 3e-4))),
+    Method("ours_lr2_1e-4", "Ours (SecondStage lr 1e-4)", overrides=(("preset", "paper"), ("lr_second", 1e-4))),
+    Method("ours_wsds_0.3", "Ours (w_sds 0.3)", overrides=(("preset", "paper"), ("w_sds", 0.3))),
     # Which noise levels the prior is asked about: at high t the 48 px prior sees only a blurred silhouette.
-    Method("ours_tmax_0.5", "Ours (SDS t_max 0.5)", overrides=(("sds_t_max", 0.5),)),
-    Method("ours_tmax_0.3", "Ours (SDS t_max 0.3)", overrides=(("sds_t_max", 0.3),)),
+    Method("ours_tmax_0.5", "Ours (SDS t_max 0.5)", overrides=(("preset", "paper"), ("sds_t_max", 0.5))),
+    Method("ours_tmax_0.3", "Ours (SDS t_max 0.3)", overrides=(("preset", "paper"), ("sds_t_max", 0.3))),
     Method("ours_tmax_0.5_lr2_3e-4", "Ours (t_max 0.5, lr2 3e-4)",
-           overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4))),
+           overrides=(("preset", "paper"), ("sds_t_max", 0.5), ("lr_second", 3e-4))),
     # Lower-variance, smoother SecondStage steps (issue: the embedded prior must not lose to L_h only):
     # two (t, eps) draws per gradient and the Large Steps preconditioner on J.
     Method("ours_smooth", "Ours (t_max 0.5, lr2 3e-4, 2 draws, smooth 0.05)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05))),
-    # A decreasing timestep schedule on top of the embedded preset (t_max 0.5 falls to this at the end).
-    Method("ours_anneal_0.25", "Ours (t_max 0.5 falling to 0.25)", overrides=(("sds_t_max_end", 0.25),)),
-    Method("ours_anneal_0.1", "Ours (t_max 0.5 falling to 0.1)", overrides=(("sds_t_max_end", 0.1),)),
+    # A decreasing timestep schedule on top of the embedded preset of the time (v1, pinned as above; t_max
+    # 0.5 falls to this at the end).
+    Method("ours_anneal_0.25", "Ours (t_max 0.5 falling to 0.25)", overrides=_V1 + (("sds_t_max_end", 0.25),)),
+    Method("ours_anneal_0.1", "Ours (t_max 0.5 falling to 0.1)", overrides=_V1 + (("sds_t_max_end", 0.1),)),
     # Large Steps' uniform Adam in the SecondStage: one step normaliser for all of J, so faces that SDS
     # pushes weakly (where L_h is flat) move proportionally less; it needs a larger lr than Adam.
     Method("ours_uadam_1e-3", "Ours (uniform Adam 1e-3)",
@@ -122,6 +130,14 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # ... and the gate: no SecondStage where the prior finds the L_h result within 10% as plausible as the source.
     Method("ours_uadam_gate", "Ours (uniform Adam + gate)",
            overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3), ("min_prior_gap", 0.1))),
+    # ... with four (t, eps) draws per SDS gradient instead of two: half the variance of each step.
+    Method("ours_draws_4", "Ours (4 SDS draws)", overrides=(("sds_draws", 4),)),
+    # Handles (and anchors) grown into regions of radius 0.04 in 3D (the paper grows handles in 2D only, and
+    # r = 0.01 is under one edge of the 3D APAP-Synth meshes): the SDS term then cannot pull a spike out at a
+    # single pinned vertex. L_h only with the same regions is its baseline.
+    Method("ours_region_0.04", "Ours (regions r 0.04)", overrides=(("region_handles", True), ("region_radius", 0.04))),
+    Method("lh_only_region_0.04", "Ours (L_h only, regions r 0.04)",
+           overrides=(("stages", "first"), ("region_handles", True), ("region_radius", 0.04))),
     Method("ours_smooth_nolora", "Ours (as above, no LoRA)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05),
                       ("lora", False))),
@@ -517,6 +533,43 @@ def is_done(root: Path, task_id: str, method: str) -> bool:
     return (method_dir(root, task_id, method) / "metrics.json").is_file()
 
 
+def stale_fields(root: Path, task_id: str, method: str, settings: RunSettings) -> dict:
+    """Preset fields on which a finished Alg. 1 run differs from what ``method`` resolves to now:
+    ``{field: (ran with, now)}``; empty when they agree, for ARAP, and for a run without ``report.json``.
+
+    The run folders are keyed by the settings tag and the method key, not by the preset's values, so a
+    changed preset row (``apap_mi.presets``) would otherwise reuse the runs made under the old one.
+    """
+    m = METHODS[method]
+    report, case = method_dir(root, task_id, method) / "report.json", Path(root) / task_id / "case.json"
+    if m.arap or not report.is_file() or not case.is_file():
+        return {}
+    ran = json.loads(report.read_text()).get("config") or {}
+    config = settings.deform_config(m)
+    values = config.preset_values(json.loads(case.read_text())["dim"])
+    used = ("preset",) + (PRESET_FIELDS if config.runs_second_stage else FIRST_STAGE_FIELDS)
+    now = {f: values[f] for f in used}
+    return {f: (ran.get(f), v) for f, v in now.items() if v is not None and f in ran and ran[f] != v}
+
+
+def set_aside_if_stale(root: Path, task_id: str, method: str, settings: RunSettings,
+                       log: Callable[[str], None] = print) -> bool:
+    """Move a finished run made under other preset values to ``<method>.stale`` (kept, replacing an older
+    one) so that the batch runs it again; True if it did."""
+    import shutil
+
+    diff = stale_fields(root, task_id, method, settings)
+    if not diff:
+        return False
+    out = method_dir(root, task_id, method)
+    aside = out.with_name(out.name + ".stale")
+    shutil.rmtree(aside, ignore_errors=True)
+    out.rename(aside)
+    log(f"[{task_id}] {method}: the preset changed since this run ("
+        + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in diff.items()) + f"); it is kept in {aside.name} and run again")
+    return True
+
+
 def _run_arap(inst: Instance, out: Path) -> tuple[np.ndarray, dict]:
     """libigl ARAP (the paper's baseline) into ``out`` (deformed.obj, summary.png, report.json): (V, timing)."""
     from apap_mi.baselines import run_arap_to_folder
@@ -648,7 +701,8 @@ def run_batch(tasks: list, method_keys: list[str], settings: RunSettings, root: 
     """Run every (task, method) not done yet under ``root``: ``jobs`` tasks at a time here, or on ``backend``.
 
     ``backend``: an :class:`apap_mi.batch.Local` or :class:`apap_mi.batch.RayCluster` (default
-    ``Local(jobs)``). Completed runs (a ``metrics.json``) are kept, so an interrupted batch resumes; a
+    ``Local(jobs)``). Completed runs (a ``metrics.json``) are kept, so an interrupted batch resumes, unless
+    made under other preset values than the method resolves to now (:func:`set_aside_if_stale`); a
     method that failed leaves ``error.txt`` and is tried again next time. Ray workers import this
     module from the repository (a path every node must see). Returns the statuses of the tasks run,
     in the order they ended.
@@ -660,6 +714,10 @@ def run_batch(tasks: list, method_keys: list[str], settings: RunSettings, root: 
     root.mkdir(parents=True, exist_ok=True)
     backend = backend or Local(jobs=jobs)
     atomic_write_json(root / "settings.json", settings.describe())
+    for t in tasks:  # a run made under other preset values than the method's now is run again
+        for k in method_keys:
+            if is_done(root, t.id, k):
+                set_aside_if_stale(root, t.id, k, settings, log)
     pending = [t for t in tasks if not all(is_done(root, t.id, k) for k in method_keys)
                or not (root / t.id / "source" / "metrics.json").is_file()]
     log(f"[experiments] {len(tasks) - len(pending)} of {len(tasks)} edits already done in {root}")

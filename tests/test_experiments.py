@@ -164,6 +164,54 @@ def test_batch_resumes_keeps_finished_runs_and_records_failures(tmp_path):
     assert common.run_batch([task], keys, settings, root, log=lambda s: None) == []  # nothing left to do
 
 
+def test_a_run_made_under_other_preset_values_is_set_aside_and_run_again(tmp_path):
+    import dataclasses
+
+    from apap_mi.presets import preset
+
+    task = common.synth_tasks("2d", 1, ["stool"], planar_vertices=400)[0]
+    settings = common.RunSettings(prior="none", iters_first=30, family_candidates=3, family_evals=5)
+    root = tmp_path / settings.tag()
+    common.run_batch([task], ["lh_only"], settings, root, log=lambda s: None)
+    out = root / task.id / "lh_only"
+    assert common.stale_fields(root, task.id, "lh_only", settings) == {}
+
+    def ran_with(folder, **changes):
+        report = json.loads((folder / "report.json").read_text())
+        report["config"].update(changes)
+        (folder / "report.json").write_text(json.dumps(report))
+        return report["config"]
+
+    ran_with(out, lr_second=0.5)  # a SecondStage value: L_h only does not depend on it
+    assert common.stale_fields(root, task.id, "lh_only", settings) == {}
+    planar = ran_with(out, keep_planar=False)["keep_planar"]
+    assert common.stale_fields(root, task.id, "lh_only", settings) == {"keep_planar": (planar, True)}
+
+    # an SDS method: the embedded 2D row's SecondStage values count
+    inst = common.load_instance(root / task.id)
+    tiny = common.RunSettings(prior="tiny", family_candidates=3, family_evals=5)
+    ours = root / task.id / "ours"
+    ours.mkdir()
+    resolved = tiny.deform_config(common.METHODS["ours"]).resolved(inst.source, inst.edit)
+    (ours / "report.json").write_text(json.dumps({"config": dataclasses.asdict(resolved)}))
+    assert common.stale_fields(root, task.id, "ours", tiny) == {}
+    ran_with(ours, lr_second=3e-4, optimizer_second="adam")
+    now = preset("tiny", "2d")
+    assert common.stale_fields(root, task.id, "ours", tiny) == {"lr_second": (3e-4, now.lr_second),
+                                                                "optimizer_second": ("adam", now.optimizer_second)}
+    assert common.stale_fields(root, task.id, "ours_embedded_v1", tiny) == {}  # no such run: nothing to say
+    assert common.stale_fields(root, task.id, "arap", tiny) == {}
+
+    # the batch keeps the old run beside the new one and runs the method again
+    lines = []
+    statuses = common.run_batch([task], ["lh_only"], settings, root, log=lines.append)
+    assert statuses[0]["ran"] == ["lh_only"]
+    assert json.loads((root / task.id / "lh_only.stale" / "report.json").read_text())["config"]["keep_planar"] is False
+    assert json.loads((out / "report.json").read_text())["config"]["keep_planar"] is True
+    assert common.stale_fields(root, task.id, "lh_only", settings) == {}
+    assert common.run_batch([task], ["lh_only"], settings, root, log=lambda s: None) == []
+
+
 def test_batch_flags_pick_where_tasks_run():
     import argparse
 
@@ -391,6 +439,7 @@ def test_complex_deform_plumbing(tmp_path):
 
 STORED_TABLES = [  # (script, results stem, the flags of the command that wrote it, files written)
     ("table1_giqa", "table1_giqa", [], (".md", ".csv", ".json")),
+    ("gate_signals", "gate_signals", [], (".md", ".json")),
     ("ablation_2d", "ablation_2d", [], (".md", ".csv", ".json")),
     ("synth_plausibility", "synth_plausibility",
      ["--methods", "ours", "ours_tmax_0.5", "ours_tmax_0.5_lr2_3e-4", "lh_only", "arap"], (".md", ".csv", ".json")),
@@ -405,6 +454,15 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     ("synth_plausibility", "gate_validation", ["--split", "validation", "--edits-2d", "8", "--edits-3d", "0", "--name",
                                                 "gate_validation", "--methods", "ours_embedded_v1", "ours_uadam_1e-3",
                                                 "ours_uadam_gate", "lh_only", "arap"], (".md", ".csv", ".json")),
+    ("synth_plausibility", "region_validation_3d", ["--split", "validation", "--edits-2d", "0", "--edits-3d", "3",
+                                                     "--name", "region_validation_3d", "--methods", "ours_region_0.04",
+                                                     "lh_only_region_0.04"], (".md", ".csv", ".json")),
+    ("synth_plausibility", "draws4_validation", ["--split", "validation", "--edits-2d", "8", "--edits-3d", "0",
+                                                  "--name", "draws4_validation", "--methods", "ours_draws_4",
+                                                  "ours_uadam_gate", "lh_only"], (".md", ".csv", ".json")),
+    ("synth_plausibility", "validation_step7000", ["--split", "validation", "--edits-2d", "8", "--edits-3d", "0",
+                                                    "--name", "validation_step7000", "--methods", "ours", "lh_only",
+                                                    "arap"], (".md", ".csv", ".json")),
     ("fig3d_compare", "fig3d_compare", [], (".md", ".json")),
     ("bench_deform", "bench_deform", [], (".md", ".json")),
     ("complex_deform", "complex_deform", [], (".md", ".json")),

@@ -1,0 +1,131 @@
+"""Which signal tells, before the SecondStage, whether SDS will improve the L_h result? (validation edits)
+
+The gate of the embedded preset (``--min-prior-gap``) reads the relative gap of the prior's denoising
+error between the L_h result and the source. This script scores that gap and one more candidate on
+finished runs of a batch, beside what the SecondStage then did (an SDS method against L_h only):
+
+- ``gap``: err(V_h) / err(V_0) - 1, with the gate's own ``apap_mi.deform.gate_error``;
+- ``pull``: ||mean_k dL_SDS/dV (V_h)|| / ||mean_k dL_SDS/dV (V_0)||, the norm of the SDS gradient on the
+  vertices averaged over K draws (view, background, t, eps), the same draws for both shapes. The noise
+  of single draws averages out; what is left is the prior's systematic pull. A source in the family
+  should feel little of it, an L_h result that needs correcting more.
+
+With the intended shape known (APAP-Synth) it also gives the cosine between the averaged descent
+direction on V_h and the way from each vertex of V_h to its nearest point of the answer: a diagnosis
+of the prior, not a candidate gate (no answer is known at run time).
+
+    python experiments/gate_signals.py --runs experiments/runs/tiny-M300-Ndef-Ldef-Rdef-spp4-s0-08ee92b5 \\
+        --tasks 2d_table_30000_taller 2d_chair_30000_back_higher ... --sds-method ours_uadam_1e-3
+
+Writes ``gate_signals.{md,json}`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments import common  # noqa: E402
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", type=Path, help="a batch's settings-tag folder (finished runs)")
+    p.add_argument("--tasks", nargs="+", help="task ids in it (validation edits)")
+    p.add_argument("--sds-method", default="ours_uadam_1e-3", help="the SDS method whose effect is explained")
+    p.add_argument("--baseline", default="lh_only")
+    p.add_argument("--draws", type=int, default=32, help="K: (view, background, t, eps) draws averaged")
+    p.add_argument("--model", default=None, help="embedded prior weights folder (default: shipped)")
+    p.add_argument("--out", type=Path, default=common.RESULTS)
+    p.add_argument("--name", default="gate_signals")
+    common.add_from_json_argument(p)
+    return p.parse_args(argv)
+
+
+def mean_pull(V: np.ndarray, renderer, prior, draws: int, seed: int = 0) -> np.ndarray:
+    """mean over ``draws`` of dL_SDS/dV at V (N, 3): the same (view, background, t, eps) for any V."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    Vt = torch.as_tensor(V, dtype=torch.float32).requires_grad_(True)
+    total = torch.zeros_like(Vt)
+    for _ in range(draws):
+        view = int(torch.randint(renderer.num_views, (1,), generator=gen))
+        background = torch.rand(3, generator=gen)
+        rgb, _ = renderer(Vt, view=view, seed=0, background=background, need_mask=False)
+        loss = prior.sds_loss(rgb.permute(2, 0, 1)[None], generator=gen)
+        (g,) = torch.autograd.grad(loss, Vt)
+        total += g
+    return (total / draws).numpy()
+
+
+def task_signals(folder: Path, sds_method: str, baseline: str, draws: int, model: str | None) -> dict:
+    from apap_mi.config import DeformConfig
+    from apap_mi.deform import build_renderers, configured_prior, gate_error
+
+    inst = common.load_instance(folder)
+    V0 = inst.source.V
+    Vh = common.load_result(folder.parent, folder.name, baseline)
+    config = DeformConfig(prior="tiny", model=model, object_name=inst.object_name).resolved(inst.source, inst.edit)
+    prior = configured_prior(config)
+    config = config.resolved(inst.source, inst.edit, prior)
+    renderer, _ = build_renderers(inst.source, config, pictures_needed=False)
+    e0, eh = (gate_error(V, renderer, prior, config.device) for V in (V0, Vh))
+    g0, gh = mean_pull(V0, renderer, prior, draws), mean_pull(Vh, renderer, prior, draws)
+    row = {"task": folder.name, "category": inst.category, "gap": eh / e0 - 1,
+           "pull": float(np.linalg.norm(gh) / np.linalg.norm(g0))}
+    if inst.target is not None:
+        from scipy.spatial import cKDTree
+
+        way = (inst.target.V[cKDTree(inst.target.V).query(Vh)[1]] - Vh).ravel()  # to the nearest answer point
+        row["cos_to_answer"] = float(-gh.ravel() @ way / (np.linalg.norm(gh) * np.linalg.norm(way) + 1e-30))
+    m = {k: json.loads((folder / k / "metrics.json").read_text()) for k in (sds_method, baseline)}
+    for metric in ("chamfer_to_intended", "family_distance"):
+        row[f"{metric}_change"] = m[sds_method][metric] - m[baseline][metric]
+    return row
+
+
+def run(args) -> tuple[dict, Path, None]:
+    for flag in ("runs", "tasks"):
+        if not getattr(args, flag):
+            raise SystemExit(f"error: --{flag} is needed (or --from-json)")
+    rows = []
+    for task in args.tasks:
+        row = task_signals(args.runs / task, args.sds_method, args.baseline, args.draws, args.model)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    data = {"settings": {"runs": str(args.runs), "sds_method": args.sds_method, "baseline": args.baseline,
+                         "draws": args.draws, "model": args.model}, "machine": common.machine(), "rows": rows}
+    return data, args.out / args.name, None
+
+
+def table(data: dict) -> str:
+    s, rows = data["settings"], data["rows"]
+    head = ("| edit | gap (err) | pull ratio | cos(descent, way to V*) | Chamfer change | family change |\n"
+            "|---|---|---|---|---|---|")
+    lines = [f"| {r['task']} | {r['gap']:+.1%} | {r['pull']:.2f} | {r.get('cos_to_answer', float('nan')):+.3f} | "
+             f"{r['chamfer_to_intended_change']:+.4f} | {r['family_distance_change']:+.4f} |" for r in rows]
+    return (f"# Gate signals: {s['sds_method']} against {s['baseline']}\n\n"
+            f"Runs: `{s['runs']}`; K = {s['draws']} draws; a change is {s['sds_method']} minus {s['baseline']} "
+            "(negative: the SecondStage helped).\n\n" + head + "\n" + "\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    data, stem, _ = common.stored_or_run(args, run)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    written = [stem.with_suffix(".md"), stem.with_suffix(".json")]
+    written[0].write_text(table(data))
+    written[1].write_text(json.dumps(data, indent=1) + "\n")
+    common.print_written(written, None, args.from_json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
