@@ -33,6 +33,7 @@ from apap_mi.geometry.poisson import PoissonSystem, RestrictedSolve
 from apap_mi.metrics import handle_error
 from apap_mi.options import TURNING_INITS
 from apap_mi.optim import make_optimizer
+from apap_mi.trust import GateResult, Safeguards, TrustResult, prior_gate, trust_region
 
 
 
@@ -63,10 +64,9 @@ class Result:
     """Per stage: 'total' and a breakdown ('solve', 'render', 'prior', 'backward', 'step')."""
     handle_error_before: float
     handle_error_after: float
-    trust: dict | None = None
-    """The SecondStage's safeguards (``apap_mi.trust``): the trust region (alpha kept, IoUs) and, under
-    'gate', the gate's errors; or why the SecondStage was skipped (``skip_unknown``, or the gate); None
-    when none applies."""
+    safeguards: Safeguards = field(default_factory=Safeguards)
+    """What the SecondStage's safeguards decided (``apap_mi.trust``): why it was skipped for an unknown
+    object, the gate's errors, the trust region's alpha and IoUs."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -452,22 +452,21 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     lora_info = None
     if adapter is not None:
         lora_info = load_given_adapter(prior, adapter, given_object)
-    config, skipped = skip_unknown_object(config, prior)  # after the adapter, whose metadata may name the object
+    config, skip_reason = skip_unknown_object(config, prior)  # after the adapter, whose metadata may name the object
     if adapter is None and config.adapts:
         lora_info = _instance_adaptation(prior, renderer, problem.mesh, config, out, progress)
     state = load_state(checkpoint, config, problem.system.device) if resume else initial_state(problem, config)
     frames = outputs.FrameRecorder(out / "frames", pictures) if out is not None and config.frame_every else None
     run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress, on_iteration,
                smoother=build_smoother(problem, config))
-    gated = optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None,
-                     gate=None if skipped else make_gate(problem, config, renderer, prior))
-    if gated is not None and gated["skipped_second_stage"]:
-        trust = gated  # J is the L_h result: nothing for the trust region to scale back
-    else:
-        trust = skipped or apply_trust_region(problem, config, state, renderer, prior)
-        if gated is not None:
-            trust = {**(trust or {}), "gate": gated}
-    result = _result(problem, config, state, trust)
+    gate = optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None,
+                    gate=None if skip_reason else make_gate(problem, config, renderer, prior))
+    safeguards = Safeguards(skip_reason=skip_reason, gate=gate)
+    V = None
+    if not safeguards.skipped_second_stage:  # else J is the L_h result: nothing for the trust region to scale back
+        trust, trust_off, V = apply_trust_region(problem, config, state, renderer, prior)
+        safeguards = dataclasses.replace(safeguards, trust_region=trust, trust_region_off=trust_off)
+    result = _result(problem, config, state, safeguards, V)
     if out is not None:
         sds = dataclasses.asdict(prior.sds) if config.runs_second_stage else None
         outputs.write_all(out, problem.mesh, problem.edit, result, pictures, frames,
@@ -475,7 +474,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     return result
 
 
-def skip_unknown_object(config: DeformConfig, prior) -> tuple[DeformConfig, dict | None]:
+def skip_unknown_object(config: DeformConfig, prior) -> tuple[DeformConfig, str | None]:
     """(config, None), or the config with the SecondStage off and why, when ``config.skip_unknown`` and the
     prior has no model of the object (``prior.knows_object``): the run then gives the L_h result."""
     if not (config.runs_second_stage and config.skip_unknown and not getattr(prior, "knows_object", True)):
@@ -484,7 +483,7 @@ def skip_unknown_object(config: DeformConfig, prior) -> tuple[DeformConfig, dict
               "the L_h one (--object NAME names a category it knows; --no-skip-unknown runs it anyway, held back "
               "by the trust region)")
     warnings.warn(reason, stacklevel=4)
-    return dataclasses.replace(config, stages="first"), {"applied": False, "skipped_second_stage": True, "reason": reason}
+    return dataclasses.replace(config, stages="first"), reason
 
 
 def build_smoother(problem: Problem, config: DeformConfig):
@@ -622,7 +621,7 @@ def initial_state(problem: Problem, config: DeformConfig) -> _State:
     return _State(J=J_init, stage=1 if config.optimises_first_stage else 2, iteration=0, optimizer=None)
 
 
-def optimise(run: _Run, state: _State, sds_term, gate=None) -> dict | None:
+def optimise(run: _Run, state: _State, sds_term, gate=None) -> GateResult | None:
     """The FirstStage (L_h) and the SecondStage (L_h + L_SDS) from wherever ``state`` stands.
 
     ``gate(J_first)`` (see :func:`make_gate`), where given, decides before the SecondStage's first
@@ -638,7 +637,7 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> dict | None:
             state.J_first = state.J.detach().clone()
         if gate is not None:
             decision = gate(state.J_first, warn=state.iteration == 0)
-            if state.iteration == 0 and not decision["runs_second_stage"]:
+            if state.iteration == 0 and not decision.runs_second_stage:
                 return decision
         run.problem.system.switch_to_fast_solves()  # two full solves per iteration from here on
         _run_stage(run, 2, run.config.iters_second, state, sds_term)
@@ -656,19 +655,17 @@ def make_gate(problem: Problem, config: DeformConfig, renderer, prior, backgroun
         return None
     if not getattr(prior, "knows_object", True):  # --no-skip-unknown: the trust region holds it back instead
         return None
-    from apap_mi.trust import prior_gate
-
     def error(V: torch.Tensor) -> float:
         return gate_error(V, renderer, prior, config.device, backgrounds, seed)
 
-    def gate(J_first: torch.Tensor, warn: bool = True) -> dict:
+    def gate(J_first: torch.Tensor, warn: bool = True) -> GateResult:
         with torch.no_grad():
             V_first = problem.system.solve(J_first, problem.T_a)
         source = torch.as_tensor(problem.mesh.V, dtype=V_first.dtype, device=V_first.device)
         result = prior_gate(error(source), error(V_first), config.min_prior_gap)
         if warn and not result.runs_second_stage:
             warnings.warn(result.message(problem.mesh.name), stacklevel=4)
-        return {"applied": True, "skipped_second_stage": not result.runs_second_stage, **result.to_dict()}
+        return result
 
     return gate
 
@@ -685,15 +682,19 @@ def gate_error(V: torch.Tensor, renderer, prior, device, backgrounds: int = 4, s
         return float(prior.denoising_error(torch.stack(images).to(device), generator=gen))
 
 
-def apply_trust_region(problem: Problem, config: DeformConfig, state: _State, renderer, prior) -> dict | None:
+def apply_trust_region(problem: Problem, config: DeformConfig, state: _State, renderer,
+                       prior) -> tuple[TrustResult | None, str | None, np.ndarray | None]:
     """Scale the SecondStage's change of J back into the trust region around the L_h result
     (``config.trust_iou``; :mod:`apap_mi.trust`), in place, where the prior does not know the object
-    (``prior.knows_object``); warns when the prior was held back."""
+    (``prior.knows_object``); warns when the prior was held back.
+
+    Returns (what the trust region did, why it was not applied, V of the final J), each None where it
+    does not apply. V is V_1 + alpha (V_2 - V_1), exact by the solve's linearity in J, so the final
+    result needs no further solve."""
     if not config.runs_second_stage or not config.trust_iou or state.J_first is None or renderer is None:
-        return None
+        return None, None, None
     if getattr(prior, "knows_object", True):
-        return {"applied": False, "reason": f"the prior knows '{config.object_name}'", "min_iou": config.trust_iou}
-    from apap_mi.trust import trust_region
+        return None, f"the prior knows '{config.object_name}'", None
 
     def silhouettes(V: np.ndarray) -> np.ndarray:
         Vt = torch.as_tensor(V, dtype=torch.float32)
@@ -705,24 +706,29 @@ def apply_trust_region(problem: Problem, config: DeformConfig, state: _State, re
         V1 = problem.system.solve(state.J_first, problem.T_a).cpu().numpy()
         V2 = problem.system.solve(state.J, problem.T_a).cpu().numpy()
     trust = trust_region(V1, V2, silhouettes, config.trust_iou)
-    if trust.held_back:
-        state.J = state.J_first + trust.alpha * (state.J - state.J_first)
-        warnings.warn(trust.message(problem.mesh.name), stacklevel=3)
-    return {"applied": True, **trust.to_dict()}
+    if not trust.held_back:
+        return trust, None, V2
+    state.J = state.J_first + trust.alpha * (state.J - state.J_first)
+    warnings.warn(trust.message(problem.mesh.name), stacklevel=3)
+    return trust, None, V1 + trust.alpha * (V2 - V1)
 
 
-def _result(problem: Problem, config: DeformConfig, state: _State, trust: dict | None = None) -> Result:
-    """The final solve, checked (finite, of a sane size) before anything is written."""
+def _result(problem: Problem, config: DeformConfig, state: _State, safeguards: Safeguards | None = None,
+            V: np.ndarray | None = None) -> Result:
+    """The final solve (``V`` where already known for ``state.J``), checked (finite, of a sane size)
+    before anything is written."""
     from apap_mi.checks import check_deformed
 
-    with torch.no_grad():
-        V = problem.system.solve(state.J, problem.T_a).cpu().numpy()
+    if V is None:
+        with torch.no_grad():
+            V = problem.system.solve(state.J, problem.T_a).cpu().numpy()
     check_deformed(problem.mesh.V, V, what="the deformation")
     edit = problem.edit
     return Result(mesh=problem.mesh.with_vertices(V), J=state.J, edit=problem.edit_used, config=config,
                   history=state.history, seconds=state.seconds,
                   handle_error_before=handle_error(problem.mesh.V, edit.handle_ids, edit.handle_targets),
-                  handle_error_after=handle_error(V, edit.handle_ids, edit.handle_targets), trust=trust)
+                  handle_error_after=handle_error(V, edit.handle_ids, edit.handle_targets),
+                  safeguards=safeguards if safeguards is not None else Safeguards())
 
 
 def _make_sds_term(renderer, prior, config: DeformConfig):

@@ -237,7 +237,7 @@ def report_dict(source: Mesh, edit, result, prior_name: str, lora_info, sds: dic
         "handle_error_after": result.handle_error_after,
         "final_losses": last,
         "lora": lora_info,
-        "trust": getattr(result, "trust", None),
+        "safeguards": result.safeguards.to_dict(),
         "machine": {"python": platform.python_version(), "torch": torch.__version__, "processor": platform.machine()},
     }
 

@@ -136,3 +136,36 @@ def prior_gate(error_source: float, error_first: float, min_gap: float) -> GateR
     if not min_gap >= 0:
         raise ValueError(f"min_gap must be >= 0, got {min_gap}")
     return GateResult(float(error_source), float(error_first), float(min_gap))
+
+
+@dataclass(frozen=True)
+class Safeguards:
+    """What the SecondStage's safeguards decided in one run (``Result.safeguards``; report.json's
+    "safeguards"). Each field is None where its safeguard was not consulted."""
+
+    skip_reason: str | None = None
+    """Why the SecondStage was skipped before it began: the prior has no model of the object
+    (``DeformConfig.skip_unknown``)."""
+    gate: GateResult | None = None
+    """The gate's errors and decision (``DeformConfig.min_prior_gap``, where the prior knows the object)."""
+    trust_region: TrustResult | None = None
+    """How much of the SecondStage's change the trust region kept (``DeformConfig.trust_iou``, where the
+    prior does not know the object)."""
+    trust_region_off: str | None = None
+    """Why the trust region was not applied though it is on (the prior knows the object)."""
+
+    @property
+    def skipped_second_stage(self) -> bool:
+        """The result is the L_h one because a safeguard stopped the SecondStage before it began."""
+        return self.skip_reason is not None or (self.gate is not None and not self.gate.runs_second_stage)
+
+    @property
+    def held_back(self) -> bool:
+        """The trust region scaled the SecondStage's change back."""
+        return self.trust_region is not None and self.trust_region.held_back
+
+    def to_dict(self) -> dict:
+        return {"skipped_second_stage": self.skipped_second_stage, "skip_reason": self.skip_reason,
+                "gate": self.gate.to_dict() if self.gate is not None else None,
+                "trust_region": self.trust_region.to_dict() if self.trust_region is not None else None,
+                "trust_region_off": self.trust_region_off}

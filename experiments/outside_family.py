@@ -119,7 +119,7 @@ def score(root: Path, task, methods: list[str], network) -> list[dict]:
             continue
         metrics = json.loads((root / task.id / key / "metrics.json").read_text())
         report_file = root / task.id / key / "report.json"
-        trust = json.loads(report_file.read_text()).get("trust") if report_file.is_file() else None
+        trust = trust_region_of(report_file)
         feat = _features(network, root / task.id / key)
         row.update(status="ok", handle_error=metrics.get("handle_error"), wall_seconds=metrics.get("wall_seconds"),
                    similarity=float(np.mean(np.sum(feat * source_feat, axis=1))),
@@ -129,6 +129,13 @@ def score(root: Path, task, methods: list[str], network) -> list[dict]:
             row["max_move"] = float(np.linalg.norm(V - ref, axis=1).max() / diag)
         rows.append(row)
     return rows
+
+
+def trust_region_of(report: Path) -> dict | None:
+    """The trust region's record in a run's report.json (``apap_mi.trust.Safeguards``), or None."""
+    if not report.is_file():
+        return None
+    return (json.loads(report.read_text()).get("safeguards") or {}).get("trust_region")
 
 
 def _features(network, folder: Path) -> np.ndarray:
@@ -145,7 +152,7 @@ def unscaled(root: Path, task_id: str, key: str = "ours_no_skip") -> np.ndarray 
     """
     V, V1 = common.load_result(root, task_id, key), common.load_result(root, task_id, REFERENCE)
     report = root / task_id / key / "report.json"
-    trust = json.loads(report.read_text()).get("trust") if report.is_file() else None
+    trust = trust_region_of(report)
     if V is None or V1 is None or not trust or "alpha" not in trust or trust["alpha"] <= 0:
         return None
     return V1 + (V - V1) / trust["alpha"]

@@ -87,15 +87,18 @@ def test_deform_scales_back_a_destroyed_shape():
     squash = torch.diag(torch.tensor([0.3, 1.0, 1.0], dtype=torch.float64))
     state = _State(J=squash @ J1, stage=2, iteration=0, optimizer=None, J_first=J1)
     with pytest.warns(UserWarning, match="does not seem to know this shape"):
-        trust = apply_trust_region(problem, config, state, renderer, _Prior(knows=False))
-    assert trust["applied"] and trust["held_back"] and 0.0 < trust["alpha"] < 1.0
-    assert trust["iou_unscaled"] < 0.9 <= trust["iou"]
-    assert torch.allclose(state.J, J1 + trust["alpha"] * (squash @ J1 - J1))
+        trust, off, V = apply_trust_region(problem, config, state, renderer, _Prior(knows=False))
+    assert off is None and trust.held_back and 0.0 < trust.alpha < 1.0
+    assert trust.iou_unscaled < 0.9 <= trust.iou
+    assert torch.allclose(state.J, J1 + trust.alpha * (squash @ J1 - J1))
+    # the V it returns (V_1 + alpha (V_2 - V_1), no further solve) is the solve of the scaled-back J
+    np.testing.assert_allclose(V, problem.system.solve(state.J, problem.T_a).cpu().numpy(), atol=1e-9)
     # negative controls: the check off, or a prior that knows the object, keep the squashed result
     state = _State(J=squash @ J1, stage=2, iteration=0, optimizer=None, J_first=J1)
     assert apply_trust_region(problem, dataclasses.replace(config, trust_iou=0.0), state, renderer,
-                              _Prior(knows=False)) is None
-    assert apply_trust_region(problem, config, state, renderer, _Prior(knows=True))["applied"] is False
+                              _Prior(knows=False)) == (None, None, None)
+    trust, off, V = apply_trust_region(problem, config, state, renderer, _Prior(knows=True))
+    assert trust is None and V is None and "knows" in off
     assert torch.equal(state.J, squash @ J1)
 
 
@@ -122,14 +125,17 @@ def test_cli_skips_or_holds_back_an_object_the_prior_does_not_know(tmp_path):
         return r, json.loads((tmp_path / out / "report.json").read_text())
 
     r, report = run(out="default")
-    assert "SecondStage was skipped" in r.stderr and report["trust"]["skipped_second_stage"]
+    safeguards = report["safeguards"]
+    assert "SecondStage was skipped" in r.stderr and safeguards["skipped_second_stage"]
+    assert "no model of" in safeguards["skip_reason"] and safeguards["gate"] is None and safeguards["trust_region"] is None
     assert report["iterations"] == {"first": 5, "second": 0}
     _, first = run("--stages", "first", out="first")
     assert np.allclose(load_mesh(tmp_path / "default" / "deformed.obj").V, load_mesh(tmp_path / "first" / "deformed.obj").V)
 
     _, held = run("--no-skip-unknown", "--trust-iou", "0.95", out="held")
-    trust = held["trust"]
-    assert held["iterations"]["second"] == 5 and trust["applied"] and trust["min_iou"] == 0.95
+    assert held["safeguards"]["skip_reason"] is None and not held["safeguards"]["skipped_second_stage"]
+    trust = held["safeguards"]["trust_region"]
+    assert held["iterations"]["second"] == 5 and trust["min_iou"] == 0.95
     assert 0.0 <= trust["alpha"] <= 1.0 and (trust["iou"] >= 0.95 or not trust["held_back"])
     bad = subprocess.run(base + ["--trust-iou", "1.5", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert bad.returncode == 2 and "--trust-iou must lie in [0, 1]" in bad.stderr
@@ -227,14 +233,18 @@ def test_deform_skips_the_second_stage_where_the_gate_finds_nothing_to_correct(e
     assert r.history["stage"].count(2) == (4 if runs else 0)
     skipped = any("SecondStage was skipped" in str(w.message) for w in caught)
     assert skipped != runs
-    gate = r.trust if not runs else r.trust["gate"]
-    assert gate["applied"] and gate["gap"] == pytest.approx(errors[1] / errors[0] - 1) and gate["skipped_second_stage"] != runs
+    gate = r.safeguards.gate
+    assert gate.gap == pytest.approx(errors[1] / errors[0] - 1) and gate.runs_second_stage == runs
+    assert r.safeguards.skipped_second_stage != runs and r.safeguards.skip_reason is None
+    # the trust region acts only on objects the prior does not know, and is not consulted after a skip
+    assert r.safeguards.trust_region is None
+    assert r.safeguards.trust_region_off == ("the prior knows 'grid'" if runs else None)
     from apap_mi.commands.deform import gate_line
 
-    line = gate_line(r.trust)  # the CLI says the gate's number where it let the stage run (a skip warns)
+    line = gate_line(r.safeguards)  # the CLI says the gate's number where it let the stage run (a skip warns)
     assert (line is not None) == runs
     if runs:
-        assert f"{gate['gap']:+.1%}" in line and "--min-prior-gap 0.1" in line
+        assert f"{gate.gap:+.1%}" in line and "--min-prior-gap 0.1" in line
 
 
 def test_a_run_resumed_within_the_second_stage_reports_its_gate(tmp_path):
@@ -262,7 +272,7 @@ def test_a_run_resumed_within_the_second_stage_reports_its_gate(tmp_path):
     r = deform(m, e, cfg, out_dir=tmp_path / "run", resume=True, prior=gated_prior(), progress=False)
     assert r.history["stage"].count(2) == 4
     np.testing.assert_allclose(r.history["L_sds"], full.history["L_sds"], rtol=1e-5)
-    assert r.trust["gate"]["gap"] == pytest.approx(1.0) and not r.trust["gate"]["skipped_second_stage"]
+    assert r.safeguards.gate.gap == pytest.approx(1.0) and not r.safeguards.skipped_second_stage
 
 
 def test_a_gate_on_a_prior_that_cannot_score_is_refused_before_anything_runs():

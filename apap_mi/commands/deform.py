@@ -6,9 +6,13 @@ import argparse
 import dataclasses
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from apap_mi.commands._common import add_mesh_and_edit, load_inputs
 from apap_mi.errors import UserError
+
+if TYPE_CHECKING:
+    from apap_mi.trust import Safeguards
 
 
 def add_parser(sub) -> None:
@@ -157,7 +161,7 @@ def run(args: argparse.Namespace, on_iteration=None) -> int:
             (args.out / COMMAND_FILE).unlink(missing_ok=True)
             _remove_if_empty(args.out)
         raise
-    line = gate_line(result.trust)
+    line = gate_line(result.safeguards)
     if line:
         print(line)
     print(
@@ -167,10 +171,10 @@ def run(args: argparse.Namespace, on_iteration=None) -> int:
     return 0
 
 
-def gate_line(trust: dict | None) -> str | None:
+def gate_line(safeguards: Safeguards) -> str | None:
     """What the SecondStage's gate decided, where it let the stage run (a skip is already a warning)."""
-    gate = (trust or {}).get("gate")
-    if not gate or not gate.get("applied") or gate.get("skipped_second_stage"):
+    gate = safeguards.gate
+    if gate is None or not gate.runs_second_stage:
         return None
-    return (f"[apap-mi] the SecondStage ran: the prior's denoising error of the L_h result is {gate['gap']:+.1%} "
-            f"against the source's (--min-prior-gap {gate['min_gap']:g})")
+    return (f"[apap-mi] the SecondStage ran: the prior's denoising error of the L_h result is {gate.gap:+.1%} "
+            f"against the source's (--min-prior-gap {gate.min_gap:g})")
