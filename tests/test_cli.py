@@ -63,3 +63,26 @@ def test_deform_piped_to_a_file_writes_a_few_progress_lines(tmp_path):
     assert "\r" not in text
     assert 2 <= len(bars) <= LOG_UPDATES + 3, text  # first, LOG_UPDATES updates, the closing line
     assert bars[-1].split("|")[0].strip().endswith("100%")
+
+
+@pytest.mark.parametrize("iters_first, runs", [(5, False), (300, True)])
+def test_demo_says_what_the_gate_decided(tmp_path, iters_first, runs):
+    """As a user types it (few SecondStage iterations): the demo writes both results and says whether the
+    prior's gate let the SecondStage run (its gap on stdout) or skipped it (a warning), as report.json
+    records. After 5 L_h iterations the table has hardly moved, so the prior sees nothing to correct; after
+    the preset's 300 its top is tilted and the SecondStage runs."""
+    import json
+
+    out = tmp_path / "demo"
+    args = [sys.executable, "-m", "apap_mi.cli", "demo", "--out", str(out), "--iters-first", str(iters_first),
+            "--iters-second", "2", "--lora-steps", "0"]
+    run = subprocess.run(args, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert (out / "deformed.obj").is_file() and (out / "arap" / "deformed.obj").is_file()
+    gate = json.loads((out / "report.json").read_text())["safeguards"]["gate"]
+    assert gate is not None and gate["runs_second_stage"] == runs, gate
+    ran = [line for line in run.stdout.splitlines() if "the SecondStage ran" in line]
+    if runs:
+        assert len(ran) == 1 and f"{gate['gap']:+.1%}" in ran[0], run.stdout
+    else:
+        assert not ran and "SecondStage was skipped" in run.stderr, run.stderr[-3000:]

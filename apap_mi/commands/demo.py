@@ -31,6 +31,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from apap_mi.baselines import run_arap_to_folder
+    from apap_mi.commands.deform import gate_line
     from apap_mi.config import DeformConfig
     from apap_mi.deform import deform
     from apap_mi.edit import read_edit_json
@@ -45,6 +46,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"[apap-mi demo] {mesh.name}: {len(mesh.V)} vertices, {len(mesh.F)} faces, prior '{args.prior}'")
     t0 = time.perf_counter()
     result = deform(mesh, edit, config, out_dir=args.out)
+    line = gate_line(result.safeguards)  # where the gate skipped the SecondStage, deform has warned
+    if line:
+        print(line)
     _, arap = run_arap_to_folder(mesh, edit, args.out / "arap", resolution=result.config.picture_resolution)
     print(
         f"[apap-mi demo] done in {time.perf_counter() - t0:.0f} s. Handle error (normalised units): "
