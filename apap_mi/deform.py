@@ -645,13 +645,17 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> GateResult | None
 
 
 def make_gate(problem: Problem, config: DeformConfig, renderer, prior, backgrounds: int = 4, seed: int = 0):
-    """The SecondStage's gate (``config.min_prior_gap``; :func:`apap_mi.trust.prior_gate`), or None when off
-    or when the prior has no model of the object (its class-conditional error is what the gate reads).
+    """The SecondStage's gate (``config.min_prior_gap``; :func:`apap_mi.trust.prior_gate`), or None when off,
+    when no FirstStage runs (``--stages second``: the stage was asked for on its own, and there is no L_h
+    result to judge) or when the prior has no model of the object (its class-conditional error is what
+    the gate reads).
 
     The prior's denoising error of the source and of the L_h result, each rendered from every view of
     the rig over the same ``backgrounds`` random colours and scored with the same noise (a generator
     seeded alike for both), so that their difference is the shapes' and not the draws'."""
     if not config.runs_second_stage or not config.min_prior_gap or renderer is None:
+        return None
+    if config.stages != "both":  # --stages second: no L_h result to judge (J_first is the source's J)
         return None
     if not getattr(prior, "knows_object", True):  # --no-skip-unknown: the trust region holds it back instead
         return None

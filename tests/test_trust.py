@@ -247,6 +247,26 @@ def test_deform_skips_the_second_stage_where_the_gate_finds_nothing_to_correct(e
         assert f"{gate.gap:+.1%}" in line and "--min-prior-gap 0.1" in line
 
 
+def test_the_gate_leaves_a_second_stage_asked_for_on_its_own():
+    """--stages second has no L_h result to judge (J_first is the source's J, as plausible as the source):
+    the gate must not skip the only stage the user asked for, which would return the mesh undeformed."""
+    from apap_mi.deform import deform
+    from apap_mi.edit import Edit
+    from test_deform import _tiny_prior
+
+    m = grid_mesh(6, jitter=0.2)
+    e = Edit([40], m.V[[40]] + [0.0, 0.1, 0.0], [3], m.V[[3]])
+    prior = _tiny_prior()
+    prior.denoising_error = lambda images, timesteps=24, generator=None: torch.tensor(1.0)  # a gap of 0
+    cfg = DeformConfig(stages="second", iters_second=4, lora=False, resolution=24, spp=1, min_prior_gap=0.1)
+    r = deform(m, e, cfg, prior=prior, progress=False)
+    assert r.history["stage"].count(2) == 4 and r.safeguards.gate is None and not r.safeguards.skipped_second_stage
+    assert r.handle_error_after < r.handle_error_before
+    # the negative control: with a FirstStage the same zero gap skips the SecondStage
+    both = deform(m, e, dataclasses.replace(cfg, stages="both", iters_first=3), prior=prior, progress=False)
+    assert both.history["stage"].count(2) == 0 and both.safeguards.gate.gap == 0.0
+
+
 def test_a_run_resumed_within_the_second_stage_reports_its_gate(tmp_path):
     """The gate decides at the SecondStage's first iteration; a run stopped after it and resumed scores it
     again for the report (the same numbers), and the resumed result is the uninterrupted one."""
