@@ -655,7 +655,7 @@ def make_gate(problem: Problem, config: DeformConfig, renderer, prior, backgroun
     seeded alike for both), so that their difference is the shapes' and not the draws'."""
     if not config.runs_second_stage or not config.min_prior_gap or renderer is None:
         return None
-    if config.stages != "both":  # --stages second: no L_h result to judge (J_first is the source's J)
+    if not config.runs_first_stage:  # --stages second: no L_h result to judge (J_first is the source's J)
         return None
     if not getattr(prior, "knows_object", True):  # --no-skip-unknown: the trust region holds it back instead
         return None
