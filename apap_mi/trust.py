@@ -159,11 +159,6 @@ class Safeguards:
         """The result is the L_h one because a safeguard stopped the SecondStage before it began."""
         return self.skip_reason is not None or (self.gate is not None and not self.gate.runs_second_stage)
 
-    @property
-    def held_back(self) -> bool:
-        """The trust region scaled the SecondStage's change back."""
-        return self.trust_region is not None and self.trust_region.held_back
-
     def to_dict(self) -> dict:
         return {"skipped_second_stage": self.skipped_second_stage, "skip_reason": self.skip_reason,
                 "gate": self.gate.to_dict() if self.gate is not None else None,
