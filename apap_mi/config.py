@@ -109,6 +109,10 @@ class DeformConfig:
     """Skip the SecondStage, with a warning, for an object the prior has no model of (the embedded prior:
     a name that matches none of its categories), so the result is the L_h one; None -> from the preset
     (the embedded prior's: skip; the paper's: run it)."""
+    skip_second_stage: bool | None = None
+    """Skip the SecondStage on every object, with a warning, so the result is the L_h one: the preset's
+    prior did not improve on L_h alone on its validation edits in this dimension (the embedded prior in
+    3D); None -> from the preset; False runs it."""
     w_h: float = 1.0
     """Weight of the handle loss L_h."""
     w_sds: float = 1.0

@@ -452,7 +452,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     lora_info = None
     if adapter is not None:
         lora_info = load_given_adapter(prior, adapter, given_object)
-    config, skip_reason = skip_unknown_object(config, prior)  # after the adapter, whose metadata may name the object
+    config, skip_reason = skipped_second_stage(config, prior)  # after the adapter, whose metadata may name the object
     if adapter is None and config.adapts:
         lora_info = _instance_adaptation(prior, renderer, problem.mesh, config, out, progress)
     state = load_state(checkpoint, config, problem.system.device) if resume else initial_state(problem, config)
@@ -474,14 +474,23 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     return result
 
 
-def skip_unknown_object(config: DeformConfig, prior) -> tuple[DeformConfig, str | None]:
-    """(config, None), or the config with the SecondStage off and why, when ``config.skip_unknown`` and the
-    prior has no model of the object (``prior.knows_object``): the run then gives the L_h result."""
-    if not (config.runs_second_stage and config.skip_unknown and not getattr(prior, "knows_object", True)):
+def skipped_second_stage(config: DeformConfig, prior) -> tuple[DeformConfig, str | None]:
+    """(config, None), or the config with the SecondStage off and why, with a warning: when the preset
+    skips it in this dimension (``config.skip_second_stage``), or when ``config.skip_unknown`` and the
+    prior has no model of the object (``prior.knows_object``). The run then gives the L_h result."""
+    if not config.runs_second_stage:
         return config, None
-    reason = (f"the prior has no model of '{config.object_name}', so the SecondStage was skipped and the result is "
-              "the L_h one (--object NAME names a category it knows; --no-skip-unknown runs it anyway, held back "
-              "by the trust region)")
+    if config.skip_second_stage and config.runs_first_stage:  # --stages second asks for the SecondStage itself
+        reason = (f"the {config.preset} preset of prior '{config.prior}' runs no SecondStage in {config.dim.upper()}: "
+                  "on its validation edits there the SDS term took shapes farther from the intended ones than L_h "
+                  "alone (experiments/results/validation_3d.md), so the result is the L_h one "
+                  "(--no-skip-second-stage runs it)")
+    elif config.skip_unknown and not getattr(prior, "knows_object", True):
+        reason = (f"the prior has no model of '{config.object_name}', so the SecondStage was skipped and the result "
+                  "is the L_h one (--object NAME names a category it knows; --no-skip-unknown runs it anyway, held "
+                  "back by the trust region)")
+    else:
+        return config, None
     warnings.warn(reason, stacklevel=4)
     return dataclasses.replace(config, stages="first"), reason
 

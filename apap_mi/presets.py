@@ -8,7 +8,8 @@ here (``describe``). Two named presets exist because the paper and the released 
   steps, 512 px renders, region handles in 2D only, region anchors always, one front camera in 2D);
 - ``embedded``: the embedded prior's own SecondStage (its default; chosen on validation edits, see the
   rows' ``source``): the paper's schedule with a capped timestep range, a smaller step, averaged SDS
-  draws, Large Steps smoothing and a trust region for objects it does not know;
+  draws, Large Steps smoothing and a trust region for objects it does not know; in 3D it runs no
+  SecondStage unless asked for, since there it did not improve on L_h alone;
 - ``official-code``: what the released code (KAIST-Visual-AI-Group/APAP) runs: N = 1000 and 200 LoRA
   steps in both dimensions, no region growth, z left free in 2D, LoRA images on white backgrounds, 4x4
   supersampling, and the four-view rig for 2D meshes too (its 2D batch script runs the 3D config).
@@ -73,6 +74,9 @@ class Preset:
     """Trust region of the SecondStage around the L_h result, as a silhouette IoU (the paper: 0, none)."""
     skip_unknown: bool = False
     """Skip the SecondStage for objects the prior has no model of (the paper: run it)."""
+    skip_second_stage: bool = False
+    """Skip the SecondStage on every object, with a warning: on this dimension's validation edits the
+    prior's SDS term moved results away from the intended shapes, where L_h alone did not (the paper: run it)."""
     source: str = "paper, supplementary Sec. B"
     """Where the numbers come from."""
 
@@ -105,11 +109,17 @@ _TINY_OFFICIAL = "the released code's schedule (see the sd rows); renders at twi
 _EMBEDDED = dict(sds_t_max=0.5, lr_second=3e-4, sds_draws=2, smooth_length=0.05, trust_iou=0.9, skip_unknown=True)
 # In 2D, Large Steps' uniform Adam (one step normaliser for all of J: weakly pushed faces move less) at
 # lr 1e-3, and the gate: no SecondStage where the prior finds the L_h result within 10% as plausible as
-# the source (gate_validation.md: 8 validation edits; the 3D rows keep Adam until validated there).
+# the source (gate_validation.md: 8 validation 2D edits).
 _EMBEDDED_2D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, min_prior_gap=0.1)
+# In 3D, no SecondStage unless asked for (--no-skip-second-stage): on 8 validation 3D edits L_h alone was
+# closer to the intended shape than the SecondStage on 6 of them, and on 5 of the 8 any fraction of the
+# SecondStage's change took the shape farther away (validation_3d.md), so it is not a matter of step size.
+# Where it is asked for, uniform Adam at lr 1e-3, closer than Adam on 7 of the 8; no gate (the gap did not
+# tell the edits it helped from those it harmed: gate_signals_3d.md).
+_EMBEDDED_3D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, skip_second_stage=True)
 _EMBEDDED_SOURCE = ("paper's schedule; SecondStage chosen on APAP-Synth validation edits (experiments/results/"
-                    "sds_strength.md, levers_validation.md, gate_validation.md); trust region: the IoU bar of "
-                    "outside_family.md")
+                    "sds_strength.md, levers_validation.md, gate_validation.md, validation_3d.md); trust region: "
+                    "the IoU bar of outside_family.md")
 
 PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "sd", "2d"): Preset(resolution=512, **_PAPER_2D),
@@ -118,7 +128,7 @@ PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "tiny", "2d"): Preset(resolution=None, source=_TINY, **_PAPER_2D),
     ("paper", "tiny", "3d"): Preset(resolution=None, source=_TINY, **_PAPER_3D),
     ("embedded", "tiny", "2d"): Preset(resolution=None, source=_EMBEDDED_SOURCE, **_EMBEDDED_2D, **_PAPER_2D),
-    ("embedded", "tiny", "3d"): Preset(resolution=None, source=_EMBEDDED_SOURCE, **_EMBEDDED, **_PAPER_3D),
+    ("embedded", "tiny", "3d"): Preset(resolution=None, source=_EMBEDDED_SOURCE, **_EMBEDDED_3D, **_PAPER_3D),
     # L_h only: no prior, no SecondStage; 256 px pictures
     ("paper", "none", "2d"): Preset(resolution=256, source="paper's FirstStage", **_PAPER_2D),
     ("paper", "none", "3d"): Preset(resolution=256, source="paper's FirstStage", **_PAPER_3D),

@@ -144,8 +144,8 @@ class Safeguards:
     "safeguards"). Each field is None where its safeguard was not consulted."""
 
     skip_reason: str | None = None
-    """Why the SecondStage was skipped before it began: the prior has no model of the object
-    (``DeformConfig.skip_unknown``)."""
+    """Why the SecondStage was skipped before it began: the preset skips it in this dimension
+    (``DeformConfig.skip_second_stage``), or the prior has no model of the object (``DeformConfig.skip_unknown``)."""
     gate: GateResult | None = None
     """The gate's errors and decision (``DeformConfig.min_prior_gap``, where the prior knows the object)."""
     trust_region: TrustResult | None = None

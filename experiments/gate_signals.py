@@ -11,8 +11,11 @@ finished runs of a batch, beside what the SecondStage then did (an SDS method ag
   should feel little of it, an L_h result that needs correcting more.
 
 With the intended shape known (APAP-Synth) it also gives the cosine between the averaged descent
-direction on V_h and the way from each vertex of V_h to its nearest point of the answer: a diagnosis
-of the prior, not a candidate gate (no answer is known at run time).
+direction on V_h and the way from each vertex of V_h to its nearest point of the answer, and the
+Chamfer and family distances of V_h + alpha (V_s - V_h) for alpha in ``ALPHAS`` (V_s: the SDS
+method's result; V* is affine in J, so this is the result of keeping that fraction of the SecondStage's
+change of J): does the prior's correction point the right way at all, or only go too far? Diagnoses of
+the prior, not candidate gates (no answer is known at run time).
 
     python experiments/gate_signals.py --runs experiments/runs/tiny-M300-Ndef-Ldef-Rdef-spp4-s0-08ee92b5 \\
         --tasks 2d_table_30000_taller 2d_chair_30000_back_higher ... --sds-method ours_uadam_1e-3
@@ -65,6 +68,10 @@ def mean_pull(V: np.ndarray, renderer, prior, draws: int, seed: int = 0) -> np.n
     return (total / draws).numpy()
 
 
+ALPHAS = (0.25, 0.5, 0.75)
+"""Fractions of the SecondStage's change at which the partial results are measured."""
+
+
 def task_signals(folder: Path, sds_method: str, baseline: str, draws: int, model: str | None) -> dict:
     from apap_mi.config import DeformConfig
     from apap_mi.deform import build_renderers, configured_prior, gate_error
@@ -88,6 +95,13 @@ def task_signals(folder: Path, sds_method: str, baseline: str, draws: int, model
     m = {k: json.loads((folder / k / "metrics.json").read_text()) for k in (sds_method, baseline)}
     for metric in ("chamfer_to_intended", "family_distance"):
         row[f"{metric}_change"] = m[sds_method][metric] - m[baseline][metric]
+    Vs = common.load_result(folder.parent, folder.name, sds_method)
+    if inst.target is not None and Vs is not None:
+        fit = common.RunSettings().family_fit()
+        partial = [common.evaluate(inst, Vh + a * (Vs - Vh), fit) for a in ALPHAS]
+        for metric in ("chamfer_to_intended", "family_distance"):
+            row[f"{metric}_by_alpha"] = {"0": m[baseline][metric], **{str(a): p[metric] for a, p in zip(ALPHAS, partial)},
+                                         "1": m[sds_method][metric]}
     return row
 
 
@@ -111,9 +125,19 @@ def table(data: dict) -> str:
             "|---|---|---|---|---|---|")
     lines = [f"| {r['task']} | {r['gap']:+.1%} | {r['pull']:.2f} | {r.get('cos_to_answer', float('nan')):+.3f} | "
              f"{r['chamfer_to_intended_change']:+.4f} | {r['family_distance_change']:+.4f} |" for r in rows]
-    return (f"# Gate signals: {s['sds_method']} against {s['baseline']}\n\n"
+    text = (f"# Gate signals: {s['sds_method']} against {s['baseline']}\n\n"
             f"Runs: `{s['runs']}`; K = {s['draws']} draws; a change is {s['sds_method']} minus {s['baseline']} "
             "(negative: the SecondStage helped).\n\n" + head + "\n" + "\n".join(lines) + "\n")
+    partial = [r for r in rows if "chamfer_to_intended_by_alpha" in r]
+    if partial:
+        alphas = list(partial[0]["chamfer_to_intended_by_alpha"])
+        text += ("\n## Keeping a fraction alpha of the SecondStage's change (V_h + alpha (V_s - V_h))\n\n"
+                 "Chamfer to intended / distance to the family; alpha 0 is the baseline's result, 1 the SDS method's.\n\n"
+                 "| edit | " + " | ".join(f"alpha {a}" for a in alphas) + " |\n|---|" + "---|" * len(alphas) + "\n")
+        text += "\n".join(f"| {r['task']} | " + " | ".join(
+            f"{r['chamfer_to_intended_by_alpha'][a]:.4f} / {r['family_distance_by_alpha'][a]:.4f}" for a in alphas) + " |"
+            for r in partial) + "\n"
+    return text
 
 
 def main(argv=None) -> int:

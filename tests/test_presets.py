@@ -57,17 +57,20 @@ def test_embedded_preset_is_the_papers_schedule_with_its_own_second_stage():
     fields chosen on validation edits; Stable Diffusion keeps the paper's SecondStage (none of them)."""
     assert DEFAULT_PRESET["tiny"] == "embedded" and DEFAULT_PRESET["sd"] == "paper"
     second = {"lr_second", "sds_t_max", "sds_draws", "smooth_length", "trust_iou", "skip_unknown"}
-    validated_in_2d = {"optimizer_second", "min_prior_gap"}  # gate_validation.md: 2D validation edits only
+    validated = {"2d": {"optimizer_second", "min_prior_gap"},  # gate_validation.md: 8 validation 2D edits
+                 "3d": {"optimizer_second", "skip_second_stage"}}  # validation_3d.md: 8 validation 3D edits
     for dim in ("2d", "3d"):
         ours, paper = PRESETS[("embedded", "tiny", dim)], PRESETS[("paper", "tiny", dim)]
         changed = {f for f in FIELDS if getattr(ours, f) != getattr(paper, f)}
-        assert changed == (second | validated_in_2d if dim == "2d" else second), dim
+        assert changed == second | validated[dim], dim
+        assert ours.skip_second_stage == (dim == "3d") and ours.optimizer_second == "uniform_adam"
         sd = PRESETS[("paper", "sd", dim)]
         assert (sd.sds_draws, sd.smooth_length, sd.trust_iou, sd.lr_second, sd.sds_t_max, sd.skip_unknown) == (
             1, 0.0, 0.0, None, None, False)
         assert sd.sds_t_max_end == paper.sds_t_max_end == ours.sds_t_max_end == 0.0  # uniform t (the schedule: tried, mixed)
         assert sd.optimizer_second == paper.optimizer_second == "adam"  # the paper's update rule
         assert sd.min_prior_gap == paper.min_prior_gap == 0.0  # the paper always runs the SecondStage
+        assert not sd.skip_second_stage and not paper.skip_second_stage
     with pytest.raises(Exception, match="no settings for --prior sd"):
         DeformConfig(prior="sd", preset="embedded").validate()
 

@@ -141,6 +141,61 @@ def test_cli_skips_or_holds_back_an_object_the_prior_does_not_know(tmp_path):
     assert bad.returncode == 2 and "--trust-iou must lie in [0, 1]" in bad.stderr
 
 
+def test_the_preset_skip_applies_where_an_L_h_result_exists_and_says_why():
+    """``skip_second_stage`` (the embedded prior's 3D preset) turns the SecondStage off with a warning and a
+    reason, whatever the object; not with --stages second (no L_h result to fall back on) or first (nothing
+    to skip); the reason for an unknown object is a different one."""
+    from apap_mi.deform import skipped_second_stage
+
+    config = DeformConfig(prior="tiny", skip_second_stage=True, skip_unknown=True, dim="3d", preset="embedded",
+                          object_name="table")
+    with pytest.warns(UserWarning, match="runs no SecondStage in 3D"):
+        off, reason = skipped_second_stage(config, _Prior(knows=True))
+    assert off.stages == "first" and "validation" in reason and "--no-skip-second-stage" in reason
+    for stages in ("second", "first"):
+        kept, none = skipped_second_stage(dataclasses.replace(config, stages=stages), _Prior(knows=True))
+        assert none is None and kept.stages == stages
+    kept, none = skipped_second_stage(dataclasses.replace(config, skip_second_stage=False), _Prior(knows=True))
+    assert none is None and kept.stages == "both"
+    with pytest.warns(UserWarning, match="no model of"):  # negative control: the other safeguard's reason
+        _, reason = skipped_second_stage(dataclasses.replace(config, skip_second_stage=False), _Prior(knows=False))
+    assert "validation" not in reason
+
+
+def test_cli_3d_embedded_default_is_the_L_h_result_until_asked_for_the_second_stage(tmp_path):
+    """As a user types it, on a 3D mesh of a category the prior knows: the default (embedded preset) says
+    why it runs no SecondStage, report.json records it and no SecondStage iteration ran;
+    --no-skip-second-stage runs it."""
+    import subprocess
+    import sys
+
+    from apap_mi.edit import Edit, write_edit_json
+    from apap_mi.geometry import save_obj
+    from conftest import sphere_mesh
+
+    m = sphere_mesh(1)
+    save_obj(m, tmp_path / "mesh.obj")
+    top, bottom = int(np.argmax(m.V[:, 1])), int(np.argmin(m.V[:, 1]))
+    write_edit_json(Edit([top], m.V[[top]] + [0, 0.1, 0], [bottom], m.V[[bottom]]), m, tmp_path / "edit.json")
+    base = [sys.executable, "-m", "apap_mi.cli", "deform", str(tmp_path / "mesh.obj"), "--edit",
+            str(tmp_path / "edit.json"), "--object", "vase", "--iters-first", "5", "--iters-second", "3",
+            "--lora-steps", "0", "--resolution", "32", "--spp", "1"]
+
+    def run(*flags, out):
+        r = subprocess.run(base + [*flags, "--out", str(tmp_path / out)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        return r, json.loads((tmp_path / out / "report.json").read_text())
+
+    r, report = run(out="default")
+    assert "runs no SecondStage in 3D" in r.stderr and "--no-skip-second-stage" in r.stderr
+    assert report["safeguards"]["skipped_second_stage"] and "validation" in report["safeguards"]["skip_reason"]
+    assert report["iterations"] == {"first": 5, "second": 0}
+    r, asked = run("--no-skip-second-stage", out="asked")
+    assert "runs no SecondStage" not in r.stderr and asked["safeguards"]["skip_reason"] is None
+    assert asked["iterations"] == {"first": 5, "second": 3}
+    assert asked["config"]["optimizer_second"] == "uniform_adam"  # the 3D row's rule where it is asked for
+
+
 def Edit_for(m):
     from apap_mi.edit import Edit
 
