@@ -290,9 +290,10 @@ def test_non_finite_loss_stops_with_checkpoint(inputs):
 def test_3d_mesh_uses_four_views():
     m = sphere_mesh(1)
     e = Edit([0], m.V[[0]] + [0.0, 0.1, 0.0], [30], m.V[[30]])
-    r = deform(m, e, DeformConfig(iters_first=3, iters_second=3, lora=False, resolution=24, spp=1), prior=_tiny_prior(),
-               progress=False)
-    assert r.config.dim == "3d" and r.config.region_handles is False
+    r = deform(m, e, DeformConfig(iters_first=3, iters_second=3, lora=False, resolution=24, spp=1,
+                                  skip_second_stage=False), prior=_tiny_prior(), progress=False)
+    assert r.config.dim == "3d" and r.config.region_handles is False and r.config.rig == "3d"
+    assert r.history["stage"].count(2) == 3  # the SecondStage ran on the 3D rig
 
 
 def test_shaded_look_shows_the_prior_the_shape_of_a_plain_mesh(tmp_path):
@@ -314,7 +315,7 @@ def test_shaded_look_shows_the_prior_the_shape_of_a_plain_mesh(tmp_path):
 
         prior.sds_loss = recording
         cfg = DeformConfig(iters_first=0, iters_second=2, lora_steps=1, resolution=32, spp=2, look=look,
-                           picture_resolution=32, frame_every=0)
+                           picture_resolution=32, frame_every=0, skip_second_stage=False)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             deform(m, e, cfg, prior=prior, out_dir=tmp_path / look, progress=False)
