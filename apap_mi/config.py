@@ -273,6 +273,13 @@ class DeformConfig:
         return self.stages in ("both", "first") or self.prior == "none"
 
     @property
+    def preset_skips_second_stage(self) -> bool:
+        """The (resolved) preset turns a SecondStage that would run off (``skip_second_stage``): only
+        where a FirstStage runs, whose L_h result is then the result (``--stages second`` asks for the
+        SecondStage itself)."""
+        return bool(self.skip_second_stage) and self.runs_second_stage and self.runs_first_stage
+
+    @property
     def optimises_first_stage(self) -> bool:
         """The run makes the FirstStage's M iterations of L_h: init 'lh' or 'transforms' (the other
         variants replace the FirstStage by their result)."""

@@ -480,7 +480,7 @@ def skipped_second_stage(config: DeformConfig, prior) -> tuple[DeformConfig, str
     prior has no model of the object (``prior.knows_object``). The run then gives the L_h result."""
     if not config.runs_second_stage:
         return config, None
-    if config.skip_second_stage and config.runs_first_stage:  # --stages second asks for the SecondStage itself
+    if config.preset_skips_second_stage:
         reason = (f"the {config.preset} preset of prior '{config.prior}' runs no SecondStage in {config.dim.upper()}: "
                   "on its validation edits there the SDS term took shapes farther from the intended ones than L_h "
                   "alone (experiments/results/validation_3d.md), so the result is the L_h one "

@@ -428,3 +428,20 @@ def test_edit_command_serves_until_ctrl_c(mesh_file, tmp_path, stop):
             proc.kill()
             proc.wait()
     assert cli(["edit", str(tmp_path / "nothing.obj")]) == 2  # a missing mesh: one line, no server
+
+
+def test_progress_total_leaves_out_a_second_stage_the_preset_skips():
+    """The panel's iteration count follows what deform will run: a 3D mesh with the embedded prior gets
+    no SecondStage iterations (its preset skips them) unless asked for; a 2D mesh and --stages second keep them."""
+    from apap_mi.edit import Edit
+    from apap_mi.editor.jobs import iterations_of
+    from conftest import sphere_mesh
+
+    sphere, grid = sphere_mesh(1), grid_mesh(4)
+    for m in (sphere, grid):
+        e = Edit([0], m.V[[0]] + [0.0, 0.1, 0.0], [len(m.V) - 1], m.V[[-1]])
+        c = DeformConfig(prior="tiny")
+        expected = (300, 0) if m is sphere else (300, 700)
+        assert iterations_of(c, m, e) == expected
+        assert iterations_of(DeformConfig(prior="tiny", skip_second_stage=False), m, e)[1] == (1000 if m is sphere else 700)
+        assert iterations_of(DeformConfig(prior="tiny", stages="second"), m, e) == (0, 1000 if m is sphere else 700)

@@ -440,6 +440,11 @@ def test_complex_deform_plumbing(tmp_path):
 STORED_TABLES = [  # (script, results stem, the flags of the command that wrote it, files written)
     ("table1_giqa", "table1_giqa", [], (".md", ".csv", ".json")),
     ("gate_signals", "gate_signals", [], (".md", ".json")),
+    ("gate_signals", "gate_signals_3d", ["--name", "gate_signals_3d"], (".md", ".json")),
+    ("synth_plausibility", "validation_3d", ["--split", "validation", "--edits-2d", "0", "--edits-3d", "8", "--name",
+                                              "validation_3d", "--n-reference", "60", "--methods", "ours",
+                                              "ours_embedded_v1", "ours_uadam_1e-3", "lh_only", "arap"],
+     (".md", ".csv", ".json")),
     ("ablation_2d", "ablation_2d", [], (".md", ".csv", ".json")),
     ("synth_plausibility", "synth_plausibility",
      ["--methods", "ours", "ours_tmax_0.5", "ours_tmax_0.5_lr2_3e-4", "lh_only", "arap"], (".md", ".csv", ".json")),

@@ -85,7 +85,7 @@ def iterations_of(config: DeformConfig, mesh: Mesh, edit) -> tuple[int, int]:
     """(M, N): the iterations of each stage a run of ``config`` makes (0 for a stage it skips)."""
     c = config.resolved(mesh, edit)
     first = c.iters_first if c.optimises_first_stage else 0  # as deform's initial_state
-    return first, (c.iters_second if c.runs_second_stage else 0)
+    return first, (c.iters_second if c.runs_second_stage and not c.preset_skips_second_stage else 0)
 
 
 @dataclass
