@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from apap_mi.errors import ConfigError
-from apap_mi.options import INITS, LOOKS, OPTIMIZERS, PRIORS, STAGES
+from apap_mi.options import INITS, LOOKS, OPTIMIZERS, PRIORS, SDS_VARIANTS, STAGES
 from apap_mi.presets import FIELDS as PRESET_FIELDS
 from apap_mi.presets import LORA_BACKGROUNDS, PRESET_NAMES, RIGS, default_preset, names_for, preset
 
@@ -19,7 +19,8 @@ if TYPE_CHECKING:  # only for annotations: `apap-mi CMD --help` builds its flags
 
 
 CHOICES = {"prior": PRIORS, "preset": PRESET_NAMES, "init": INITS, "stages": STAGES, "look": LOOKS,
-           "dim": ("auto", "2d", "3d"), "rig": RIGS, "lora_background": LORA_BACKGROUNDS, "optimizer_second": OPTIMIZERS}
+           "dim": ("auto", "2d", "3d"), "rig": RIGS, "lora_background": LORA_BACKGROUNDS, "optimizer_second": OPTIMIZERS,
+           "sds_variant": SDS_VARIANTS}
 """The fields that take one of a fixed set of names (checked by ``validate``, offered by the CLI); a field
 whose default is None may also be None (filled by ``resolved``)."""
 
@@ -86,6 +87,14 @@ class DeformConfig:
     """(t, eps) draws averaged per SDS gradient; None -> from the preset (1, the paper's, unless the
     prior's preset says otherwise). K draws have 1/K of one draw's variance; the embedded prior
     evaluates them in one batched call."""
+    sds_variant: str | None = None
+    """Score distillation of the SecondStage: 'sds' (the paper's, Eqn. 6: w(t) (eps_hat(x_t) - eps)) or 'dds'
+    (the delta denoising score, Hertz et al. 2023: the source mesh is rendered from the same view over the
+    same background and noised with the same (t, eps), and the gradient is w(t) (eps_hat(x_t) -
+    eps_hat(x_t^src))). With 'dds' the source is a fixed point: the prior's pull on the source itself
+    (towards its family's mean) cancels, as does eps, so what is left asks only that the change from the
+    source be one the prior finds likely (``apap_mi.prior.base.dds_gradient``); it costs a second render
+    (without gradients) and twice the denoiser's batch. None -> from the preset."""
     smooth_length: float | None = None
     """Smoothing length (normalised units) of the Large Steps preconditioner (Nicolet et al. 2021)
     applied to the SecondStage gradient of J on the face graph, (I + lambda L_F)^-1 with

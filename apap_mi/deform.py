@@ -459,7 +459,8 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     frames = outputs.FrameRecorder(out / "frames", pictures) if out is not None and config.frame_every else None
     run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress, on_iteration,
                smoother=build_smoother(problem, config))
-    gate = optimise(run, state, _make_sds_term(renderer, prior, config) if config.runs_second_stage else None,
+    sds_term = _make_sds_term(renderer, prior, config, problem.mesh.V) if config.runs_second_stage else None
+    gate = optimise(run, state, sds_term,
                     gate=None if skip_reason else make_gate(problem, config, renderer, prior))
     safeguards = Safeguards(skip_reason=skip_reason, gate=gate)
     V = None
@@ -526,6 +527,9 @@ def configured_prior(config: DeformConfig, prior=None):
                               f"{config.sds_draws} needs the embedded prior (--prior tiny)")
         prior = copy.copy(prior)
         prior.sds = dataclasses.replace(prior.sds, draws=config.sds_draws)
+    if config.sds_variant == "dds" and not prior.supports_reference:
+        raise DeformError(f"prior {prior.name!r} cannot score a render against a reference, which --sds-variant dds "
+                          "needs; use --sds-variant sds or --prior tiny (or sd)")
     if config.min_prior_gap and not prior.has_denoising_error:
         raise DeformError(f"prior {prior.name!r} cannot score how plausible a render is, which the SecondStage's gate "
                           f"(--min-prior-gap {config.min_prior_gap}) needs; use --min-prior-gap 0 or the embedded "
@@ -744,19 +748,31 @@ def _result(problem: Problem, config: DeformConfig, state: _State, safeguards: S
                   safeguards=safeguards if safeguards is not None else Safeguards())
 
 
-def _make_sds_term(renderer, prior, config: DeformConfig):
+def _make_sds_term(renderer, prior, config: DeformConfig, V_source=None):
     """L_SDS(R(V, C_i)) for a view sampled uniformly per iteration, over a random background; the prior
-    is told how far the SecondStage has come (for a timestep schedule, ``SDSConfig.t_max_end``)."""
+    is told how far the SecondStage has come (for a timestep schedule, ``SDSConfig.t_max_end``). With
+    ``config.sds_variant`` 'dds', ``V_source`` (the source's vertices) is rendered from the same view over
+    the same background with the same samples, as the reference of the delta denoising score."""
+    if config.sds_variant == "dds" and V_source is None:
+        raise ValueError("sds_variant 'dds' needs the source's vertices (V_source)")
+    V_ref = torch.as_tensor(V_source, dtype=torch.float32) if config.sds_variant == "dds" else None
 
     def sds_term(V: torch.Tensor, it: int, gen: torch.Generator, timer) -> torch.Tensor:
         view = int(torch.randint(renderer.num_views, (1,), generator=gen))
         background = torch.rand(3, generator=gen, dtype=torch.float32)
         render_seed = int(torch.randint(2**31 - 1, (1,), generator=gen))
+        reference = None
         with timer("render"):
             rgb, _ = renderer(V.float(), view=view, seed=render_seed, background=background.to(V.device), need_mask=False)
+            if V_ref is not None:
+                with torch.no_grad():
+                    ref, _ = renderer(V_ref.to(V.device), view=view, seed=render_seed,
+                                      background=background.to(V.device), need_mask=False)
+                reference = ref.permute(2, 0, 1)[None].to(config.device)
         with timer("prior"):
             image = rgb.permute(2, 0, 1)[None].to(config.device)
-            L_sds = prior.sds_loss(image, generator=gen, progress=it / max(config.iters_second - 1, 1))
+            kwargs = {} if reference is None else {"reference": reference}
+            L_sds = prior.sds_loss(image, generator=gen, progress=it / max(config.iters_second - 1, 1), **kwargs)
         return L_sds
 
     return sds_term

@@ -63,6 +63,8 @@ class Preset:
     (the paper: 0, no schedule: uniform t)."""
     sds_draws: int = 1
     """(t, eps) draws averaged per SDS gradient (the paper: 1)."""
+    sds_variant: str = "sds"
+    """Score distillation of the SecondStage (one of ``apap_mi.options.SDS_VARIANTS``; the paper: 'sds')."""
     smooth_length: float = 0.0
     """Large Steps smoothing length of the SecondStage gradient of J (the paper: 0, plain Adam)."""
     optimizer_second: str = "adam"

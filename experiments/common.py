@@ -145,6 +145,13 @@ METHODS: dict[str, Method] = {m.key: m for m in (
            overrides=(("region_handles", True), ("region_radius", 0.04)) + _RUN_SECOND),
     Method("lh_only_region_0.04", "Ours (L_h only, regions r 0.04)",
            overrides=(("stages", "first"), ("region_handles", True), ("region_radius", 0.04))),
+    # The delta denoising score against the source's renders in place of SDS (Hertz et al. 2023): the prior's
+    # pull on the source itself cancels, so the source is a fixed point and only the change from it is judged.
+    Method("ours_dds", "Ours (DDS)", overrides=(("sds_variant", "dds"),) + _RUN_SECOND),
+    Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
+           + _RUN_SECOND),
+    Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",
+           overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
     Method("ours_smooth_nolora", "Ours (as above, no LoRA)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05),
                       ("lora", False)) + _RUN_SECOND),

@@ -118,6 +118,52 @@ def test_second_stage_gradient_reaches_J_and_L_h_stays_bounded():
     assert h[30:].max() < 10 * h[0]
 
 
+def test_dds_term_is_zero_at_the_source_and_scores_against_its_render():
+    """sds_variant 'dds': the SecondStage's term renders the source from the same view, background and
+    samples as the deforming mesh and hands it to the prior as the reference; at the source itself the
+    gradient on J vanishes (up to the solve's rounding), where plain SDS pulls (negative control); a
+    moved mesh gets a gradient."""
+    from apap_mi.deform import _make_sds_term, _Timer, prepare_edit
+    from apap_mi.geometry import PoissonSystem
+    from apap_mi.render import Renderer
+
+    m = grid_mesh(8, jitter=0.2)
+    e = Edit([76], m.V[[76]] + [0.0, 0.12, 0.0], [4], m.V[[4]])
+    prior = _tiny_prior()
+    cfg = DeformConfig(resolution=32, spp=2, sds_variant="dds").resolved(m, e)
+    system = PoissonSystem(m.V, m.F, prepare_edit(m, e, cfg).anchor_ids)
+    renderer = Renderer(m, views="2d", resolution=32, spp=2)
+
+    def grad_J(config, J0, V_source=m.V):
+        J = J0.clone().requires_grad_(True)
+        term = _make_sds_term(renderer, prior, config, V_source)
+        term(system.solve(J), 0, torch.Generator().manual_seed(0), _Timer()).backward()
+        return J.grad
+
+    plain = grad_J(dataclasses.replace(cfg, sds_variant="sds"), system.J0)
+    at_source = grad_J(cfg, system.J0)
+    moved = system.J0 + 0.05 * torch.randn(system.J0.shape, generator=torch.Generator().manual_seed(1), dtype=system.J0.dtype)
+    away = grad_J(cfg, moved)
+    assert plain.abs().max() > 0 and away.abs().max() > 0
+    assert at_source.abs().max() <= 1e-3 * away.abs().max()
+    with pytest.raises(ValueError, match="source's vertices"):
+        _make_sds_term(renderer, prior, cfg, None)
+
+
+def test_dds_needs_a_prior_that_takes_a_reference():
+    from apap_mi.prior.base import NoPrior
+
+    class NoReference(NoPrior):
+        name = "plain"
+        supports_reference = False
+
+    m = grid_mesh(4)
+    e = Edit([20], m.V[[20]] + [0.0, 0.05, 0.0], [0], m.V[[0]])
+    with pytest.raises(DeformError, match="--sds-variant dds"):
+        deform(m, e, DeformConfig(sds_variant="dds", sds_draws=1, iters_first=1, iters_second=1, lora=False, resolution=16),
+               prior=NoReference(), progress=False)
+
+
 @pytest.mark.parametrize("stages, lr, lr_second, expected", [
     ("first", 2e-3, 5e-4, 2e-3),   # FirstStage steps with lr
     ("second", 2e-3, 5e-4, 5e-4),  # SecondStage with lr_second when given

@@ -198,6 +198,27 @@ def test_float16_prior_runs_sds_and_lora(tiny_dir):
     assert {p.dtype for p in prior.unet.parameters() if p.requires_grad} == {torch.float32}  # LoRA kept in fp32
 
 
+def test_dds_is_zero_at_its_reference_and_an_sds_difference_elsewhere(prior):
+    """sds_variant 'dds' with the SD prior: the reference shares the posterior noise, t and eps, so an image
+    scored against itself gets exactly zero gradient (plain SDS does not: negative control), and another
+    reference gives a gradient that differs from plain SDS."""
+    torch.manual_seed(100)
+    images = torch.rand(1, 3, 40, 40)
+    other = torch.rand(1, 3, 40, 40)
+
+    def grad(reference=None):
+        x = images.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(prior.sds_loss(x, torch.Generator().manual_seed(3), reference=reference), x)
+        return g
+
+    assert grad(images).abs().max() == 0
+    plain, against_other = grad(), grad(other)
+    assert plain.abs().max() > 0 and against_other.abs().max() > 0
+    assert not torch.allclose(plain, against_other)
+    with pytest.raises(ValueError, match="reference must have"):
+        prior.sds_loss(images, reference=other[..., :8])
+
+
 def test_sds_input_checks(prior):
     with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
         prior.sds_loss(torch.rand(3, 32, 32))

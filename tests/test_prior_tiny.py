@@ -165,6 +165,34 @@ def test_averaged_draws_are_the_mean_of_single_draws_and_reduce_the_variance():
     assert 0.1 < ratio < 0.45, ratio  # 1/K = 0.25, with the sampling error of 40 seeds
 
 
+def test_dds_gradient_is_the_difference_of_the_two_sds_gradients_and_zero_at_its_reference():
+    """sds_variant 'dds': with a reference, the same (t, eps) noise both images, so the gradient is
+    w(t)(eps_hat(x_t) - eps_hat(x_t^ref)) = SDS(x) - SDS(x_ref) with the same draws (eps cancels; no
+    clamp binds at clip 1e9). An image scored against itself gets exactly zero; without a reference the
+    same image does not (negative control). Its variance over seeds near the reference is far below SDS's."""
+    cfg = tiny_config()
+    sds = SDSConfig(guidance_scale=2.5, grad_clip=1e9, draws=2)
+    prior = TinyPrior.from_config(cfg, seed=3, category="mug", sds=sds)
+    images = torch.rand(1, 3, 8, 8, generator=torch.Generator().manual_seed(1))
+    reference = (images + 0.05 * torch.randn(images.shape, generator=torch.Generator().manual_seed(2))).clamp(0, 1)
+
+    def grad(x, seed, ref=None):
+        x = x.clone().requires_grad_(True)
+        prior.sds_loss(x, generator=torch.Generator().manual_seed(seed), reference=ref).backward()
+        return x.grad
+
+    scale = 2 / images.numel()
+    torch.testing.assert_close(grad(images, 5, reference), grad(images, 5) - grad(reference, 5),
+                               rtol=0, atol=scale * 1e-4)
+    assert grad(images, 5, images).abs().max() == 0
+    assert grad(images, 5).abs().max() > 100 * scale * 1e-4
+    dds = torch.stack([grad(images, s, reference) for s in range(24)])
+    plain = torch.stack([grad(images, s) for s in range(24)])
+    assert float(dds.var(dim=0).mean()) < 0.05 * float(plain.var(dim=0).mean())
+    with pytest.raises(ValueError, match="reference must have"):
+        prior.sds_loss(images, reference=reference[..., :4])
+
+
 def test_sds_gradient_reaches_a_larger_render_through_the_resize():
     prior = TinyPrior.from_config(tiny_config(), category="table")
     images = torch.rand(1, 3, 32, 32, requires_grad=True)

@@ -8,7 +8,7 @@ from importlib import import_module
 
 _WHERE = {
     "NoPrior": "base", "Prior": "base", "SDSConfig": "base", "composite": "base", "guided_noise": "base",
-    "sample_timestep": "base", "sds_gradient": "base", "sds_surrogate": "base",
+    "sample_timestep": "base", "sds_gradient": "base", "dds_gradient": "base", "sds_surrogate": "base",
     "PRIOR_NAMES": "factory", "load_prior": "factory",
     "AdapterError": "adapters", "find_adapter": "adapters", "LoRAMetadata": "adapters", "LoRATrainConfig": "lora",
     "ModelNotFoundError": "sd", "StableDiffusionPrior": "sd",

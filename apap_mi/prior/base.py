@@ -70,6 +70,22 @@ def sds_gradient(eps_hat: torch.Tensor, eps: torch.Tensor, alpha_bar_t: torch.Te
     return g.clamp(-clip, clip)
 
 
+def dds_gradient(eps_hat: torch.Tensor, eps_hat_ref: torch.Tensor, alpha_bar_t: torch.Tensor,
+                 clip: float) -> torch.Tensor:
+    """w(t) (eps_hat(x_t) - eps_hat(x_t^ref)), clamped as :func:`sds_gradient`: the delta denoising score
+    (DDS; Hertz, Aberman and Cohen-Or, ICCV 2023).
+
+    x_t and x_t^ref are the image and a reference noised with the same t and eps. The SDS gradient of the
+    reference is subtracted from the image's: in expectation SDS(x) - SDS(x_ref), so the reference is a
+    fixed point and whatever pull the prior exerts on it (towards its family's mean, where it draws the
+    family coarsely) cancels; and eps itself cancels, so what is left of the noise is the difference of
+    two strongly correlated predictions. Near the reference, for a locally Gaussian prior with covariance
+    S, the gradient is about S^-1 (x - x_ref): a change along the family's own variation (a taller table)
+    costs little, one across it (a tilted top, a foot off the floor) costs much.
+    """
+    return sds_gradient(eps_hat, eps_hat_ref, alpha_bar_t, clip)
+
+
 def sds_surrogate(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     """Loss whose gradient w.r.t. ``x`` is ``grad / x.numel()``.
 
@@ -87,6 +103,8 @@ class Prior(abc.ABC):
     name: str = "prior"
     batched_draws: bool = False
     """Whether :meth:`sds_loss` honours ``sds.draws`` > 1 (the embedded prior does, in one batched call)."""
+    supports_reference: bool = False
+    """Whether :meth:`sds_loss` takes a ``reference`` (the delta denoising score, :func:`dds_gradient`)."""
 
     @property
     def knows_object(self) -> bool:
@@ -103,11 +121,14 @@ class Prior(abc.ABC):
 
     @abc.abstractmethod
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
-                 progress: float = 0.0) -> torch.Tensor:
+                 progress: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
         """Scalar SDS loss for (B, 3, H, W) images in [0, 1]; its gradient is the SDS gradient of Eqn. 6.
 
         ``progress`` in [0, 1] is how far the SecondStage has come; it matters only with a timestep
-        schedule (``sds.t_max_end``)."""
+        schedule (``sds.t_max_end``). ``reference`` (images of the same shape, e.g. the source's renders
+        from the same views over the same backgrounds) turns it into the delta denoising score
+        (:func:`dds_gradient`): the same (t, eps) noises the reference too, and the gradient is the difference
+        of the two noise predictions. A prior that cannot (``supports_reference`` False) raises."""
 
     def denoising_error(self, images: torch.Tensor, timesteps: int = 24,
                         generator: torch.Generator | None = None) -> torch.Tensor:
@@ -155,8 +176,10 @@ class NoPrior(Prior):
     def __init__(self) -> None:
         self.sds = SDSConfig()  # the interface's; L_SDS = 0 whatever it says
 
+    supports_reference = True
+
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
-                 progress: float = 0.0) -> torch.Tensor:
+                 progress: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
         return images.sum() * 0.0
 
 

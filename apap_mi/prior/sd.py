@@ -31,7 +31,15 @@ import torch
 import torch.nn.functional as F
 
 from apap_mi.errors import UserError
-from apap_mi.prior.base import Prior, SDSConfig, guided_noise, sample_timestep, sds_gradient, sds_surrogate
+from apap_mi.prior.base import (
+    Prior,
+    SDSConfig,
+    dds_gradient,
+    guided_noise,
+    sample_timestep,
+    sds_gradient,
+    sds_surrogate,
+)
 from apap_mi.prior.lora import (
     LoRAMetadata,
     LoRATrainConfig,
@@ -170,6 +178,7 @@ class StableDiffusionPrior(Prior):
     """
 
     name = "sd"
+    supports_reference = True
 
     def __init__(
         self,
@@ -286,6 +295,18 @@ class StableDiffusionPrior(Prior):
         posterior = self.vae.encode((images * 2.0 - 1.0).to(self.dtype)).latent_dist
         return (posterior.sample(generator) * self.vae.config.scaling_factor).float()
 
+    def encode_pair(self, images: torch.Tensor, reference: torch.Tensor,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+        """(2B, 4, R/8, R/8): :meth:`encode` of ``images`` and then of ``reference`` in one VAE call, both
+        posterior samples drawn with the same noise (so equal images give equal latents)."""
+        from diffusers.utils.torch_utils import randn_tensor
+
+        B = images.shape[0]
+        posterior = self.vae.encode((torch.cat([images, reference]) * 2.0 - 1.0).to(self.dtype)).latent_dist
+        noise = randn_tensor(posterior.mean[:B].shape, generator=generator, device=self.device, dtype=posterior.mean.dtype)
+        sample = posterior.mean + posterior.std * torch.cat([noise, noise])
+        return (sample * self.vae.config.scaling_factor).float()
+
     def predict_noise(self, z_t: torch.Tensor, t: torch.Tensor, embeddings: torch.Tensor) -> torch.Tensor:
         """eps_hat(z_t; y, t) of the UNet (with LoRA if present), float32; embeddings (b, 77, D)."""
         return self.unet(z_t.to(self.dtype), t, encoder_hidden_states=embeddings.to(self.dtype)).sample.float()
@@ -293,27 +314,39 @@ class StableDiffusionPrior(Prior):
     # -- Prior interface --------------------------------------------------------------------
 
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
-                 progress: float = 0.0) -> torch.Tensor:
+                 progress: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
         """Scalar L_SDS of (B, 3, H, W) images in [0, 1]; d/dimages is the SDS gradient through the VAE.
 
-        Random draws, in this order: t (``sample_timestep``), the VAE posterior sample, eps.
+        Random draws, in this order: t (``sample_timestep``), the VAE posterior sample, eps. With
+        ``reference`` (images of the same shape), it is encoded with the same posterior noise (:meth:`encode_pair`), noised with the same t and eps, and the gradient is the delta denoising score
+        (:func:`apap_mi.prior.base.dds_gradient`).
         """
         from diffusers.utils.torch_utils import randn_tensor
 
         self._check_images(images)
         B = images.shape[0]
         t = sample_timestep(self.num_train_timesteps, self.sds, generator, progress)
-        z = self.encode(self.resize(images), generator)
+        if reference is None:
+            z_all = self.encode(self.resize(images), generator)
+        else:
+            if reference.shape != images.shape:
+                raise ValueError(f"reference must have the images' shape {tuple(images.shape)}, got {tuple(reference.shape)}")
+            z_all = self.encode_pair(self.resize(images), self.resize(reference.detach().to(images)), generator)
+        z = z_all[:B]
         eps = randn_tensor(z.shape, generator=generator, device=self.device, dtype=z.dtype)
         alpha_bar_t = self.alphas_cumprod[t]
         uncond, cond = self.text_embeddings(self.prompt)
         with torch.no_grad():
-            z_t = noisy_sample(z.detach(), eps, alpha_bar_t.expand(B))
-            embeddings = torch.cat([uncond.expand(B, -1, -1), cond.expand(B, -1, -1)])
-            steps = torch.full((2 * B,), t, dtype=torch.long, device=self.device)
+            z_t = noisy_sample(z_all.detach(), eps.repeat(len(z_all) // B, 1, 1, 1), alpha_bar_t.expand(len(z_all)))
+            n = len(z_t)
+            embeddings = torch.cat([uncond.expand(n, -1, -1), cond.expand(n, -1, -1)])
+            steps = torch.full((2 * n,), t, dtype=torch.long, device=self.device)
             eps_u, eps_c = self.predict_noise(torch.cat([z_t, z_t]), steps, embeddings).chunk(2)
             eps_hat = guided_noise(eps_c, eps_u, self.sds.guidance_scale)
-            g = sds_gradient(eps_hat, eps, alpha_bar_t, self.sds.grad_clip)
+            if reference is None:
+                g = sds_gradient(eps_hat, eps, alpha_bar_t, self.sds.grad_clip)
+            else:
+                g = dds_gradient(eps_hat[:B], eps_hat[B:], alpha_bar_t, self.sds.grad_clip)
         return sds_surrogate(z, g)
 
     def finetune(

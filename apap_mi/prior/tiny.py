@@ -30,6 +30,7 @@ from apap_mi.prior.tiny_config import TinyPriorConfig
 from apap_mi.prior.base import (
     Prior,
     SDSConfig,
+    dds_gradient,
     guided_noise,
     sample_timestep,
     sds_gradient,
@@ -106,6 +107,8 @@ class TinyPrior(Prior):
     name = "tiny"
 
     batched_draws = True
+
+    supports_reference = True
 
     def __init__(
         self,
@@ -184,15 +187,20 @@ class TinyPrior(Prior):
         return eps[:B], eps[B:]
 
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
-                 progress: float = 0.0) -> torch.Tensor:
+                 progress: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
         """SDS (Eqn. 6): grad = w(t) (eps_hat(x_t; y, t) - eps), w(t) = 1 - alpha_bar_t, clamped.
 
         images: (B, 3, H, W) in [0, 1] on the prior's device, resized to image_size. Returns the
         surrogate loss whose gradient w.r.t. x0 = 2 image - 1 is grad / x0.numel() (see sds_surrogate).
         With ``sds.draws`` = K > 1, grad is the mean over K independent (t, eps) draws, evaluated in one
         batched UNet call (random draws in this order: the K timesteps, then the noise of all draws).
+        With ``reference`` (images of the same shape), the same draws noise it too and grad is the delta
+        denoising score w(t) (eps_hat(x_t) - eps_hat(x_t^ref)) (:func:`apap_mi.prior.base.dds_gradient`),
+        with both predictions in the same batched call.
         """
         x0 = to_model_space(images.to(self.device, torch.float32), self.image_size)
+        if reference is not None and reference.shape != images.shape:
+            raise ValueError(f"reference must have the images' shape {tuple(images.shape)}, got {tuple(reference.shape)}")
         K, B = self.sds.draws, x0.shape[0]
         ts = [sample_timestep(self.config.num_train_timesteps, self.sds, generator, progress) for _ in range(K)]
         eps = torch.randn((K * B, *x0.shape[1:]), generator=generator, device="cpu").to(self.device)
@@ -200,11 +208,21 @@ class TinyPrior(Prior):
         alpha_bar = self.alphas_cumprod[t]
         with torch.no_grad():
             x_t = add_noise(x0.detach().repeat(K, 1, 1, 1), eps, alpha_bar)
-            eps_c, eps_u = self.predict_noise(x_t, t, self._label)
-            eps_hat = guided_noise(eps_c, eps_u, self.sds.guidance_scale) if self._label != self.config.null_class else eps_u
-            grad = sds_gradient(eps_hat, eps, alpha_bar.view(-1, 1, 1, 1), self.sds.grad_clip)
+            if reference is None:
+                eps_hat = self._guided(x_t, t)
+                grad = sds_gradient(eps_hat, eps, alpha_bar.view(-1, 1, 1, 1), self.sds.grad_clip)
+            else:
+                x0_ref = to_model_space(reference.to(self.device, torch.float32), self.image_size)
+                x_t_ref = add_noise(x0_ref.repeat(K, 1, 1, 1), eps, alpha_bar)
+                eps_hat, eps_hat_ref = self._guided(torch.cat([x_t, x_t_ref]), torch.cat([t, t])).chunk(2)
+                grad = dds_gradient(eps_hat, eps_hat_ref, alpha_bar.view(-1, 1, 1, 1), self.sds.grad_clip)
             grad = grad.view(K, *x0.shape).mean(dim=0)
         return sds_surrogate(x0, grad)
+
+    def _guided(self, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The guided noise prediction of SDS (CFG with the category; the null class alone without one)."""
+        eps_c, eps_u = self.predict_noise(x_t, t, self._label)
+        return guided_noise(eps_c, eps_u, self.sds.guidance_scale) if self._label != self.config.null_class else eps_u
 
     def denoising_loss(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Denoising loss (Sec. 3.2, Eqn. 7) of (B, 3, H, W) images in [0, 1] under the current category.
