@@ -150,6 +150,26 @@ def test_dds_term_is_zero_at_the_source_and_scores_against_its_render():
         _make_sds_term(renderer, prior, cfg, None)
 
 
+def test_cli_sds_variant_as_a_user_types_it(tmp_path):
+    """`apap-mi deform ... --sds-variant dds` runs the SecondStage with the delta denoising score and says so
+    in report.json; an unknown variant is refused with the choices."""
+    import subprocess
+    import sys
+
+    m = grid_mesh(6)
+    save_obj(m, tmp_path / "mesh.obj")
+    write_edit_json(Edit([40], m.V[[40]] + [0.0, 0.08, 0.0], [3], m.V[[3]]), m, tmp_path / "edit.json")
+    base = [sys.executable, "-m", "apap_mi.cli", "deform", str(tmp_path / "mesh.obj"), "--edit", str(tmp_path / "edit.json"),
+            "--object", "table", "--iters-first", "5", "--iters-second", "3", "--lora-steps", "0", "--min-prior-gap", "0",
+            "--resolution", "32", "--spp", "1", "--frame-every", "0", "--picture-resolution", "32"]
+    r = subprocess.run(base + ["--sds-variant", "dds", "--out", str(tmp_path / "dds")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    report = json.loads((tmp_path / "dds" / "report.json").read_text())
+    assert report["config"]["sds_variant"] == "dds" and report["iterations"] == {"first": 5, "second": 3}
+    r = subprocess.run(base + ["--sds-variant", "ism", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
+    assert r.returncode != 0 and "sds" in r.stderr and "dds" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_dds_needs_a_prior_that_takes_a_reference():
     from apap_mi.prior.base import NoPrior
 
