@@ -33,6 +33,7 @@ from apap_mi.geometry.poisson import PoissonSystem, RestrictedSolve
 from apap_mi.metrics import handle_error
 from apap_mi.options import TURNING_INITS
 from apap_mi.optim import make_optimizer
+from apap_mi.presets import preset
 from apap_mi.trust import GateResult, Safeguards, TrustResult, prior_gate, trust_region
 
 
@@ -481,11 +482,13 @@ def skipped_second_stage(config: DeformConfig, prior) -> tuple[DeformConfig, str
     prior has no model of the object (``prior.knows_object``). The run then gives the L_h result."""
     if not config.runs_second_stage:
         return config, None
-    if config.preset_skips_second_stage:
+    if config.preset_skips_second_stage and preset(config.prior, config.dim, config.preset).skip_second_stage:
         reason = (f"the {config.preset} preset of prior '{config.prior}' runs no SecondStage in {config.dim.upper()}: "
                   "on its validation edits there the SDS term took shapes farther from the intended ones than L_h "
                   "alone (experiments/results/validation_3d.md), so the result is the L_h one "
                   "(--no-skip-second-stage runs it)")
+    elif config.preset_skips_second_stage:
+        reason = "the SecondStage was skipped as asked (--skip-second-stage), so the result is the L_h one"
     elif config.skip_unknown and not getattr(prior, "knows_object", True):
         reason = (f"the prior has no model of '{config.object_name}', so the SecondStage was skipped and the result "
                   "is the L_h one (--object NAME names a category it knows; --no-skip-unknown runs it anyway, held "

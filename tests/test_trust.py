@@ -160,6 +160,9 @@ def test_the_preset_skip_applies_where_an_L_h_result_exists_and_says_why():
     with pytest.warns(UserWarning, match="no model of"):  # negative control: the other safeguard's reason
         _, reason = skipped_second_stage(dataclasses.replace(config, skip_second_stage=False), _Prior(knows=False))
     assert "validation" not in reason
+    with pytest.warns(UserWarning, match="as asked"):  # forced where the preset runs it: no validation cited
+        off, reason = skipped_second_stage(dataclasses.replace(config, dim="2d"), _Prior(knows=True))
+    assert off.stages == "first" and "validation" not in reason and "--skip-second-stage" in reason
 
 
 def test_cli_3d_embedded_default_is_the_L_h_result_until_asked_for_the_second_stage(tmp_path):
