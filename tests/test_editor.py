@@ -3,6 +3,7 @@ settings, and the viser server driven through viser's Python API (buttons presse
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -440,8 +441,28 @@ def test_progress_total_leaves_out_a_second_stage_the_preset_skips():
     sphere, grid = sphere_mesh(1), grid_mesh(4)
     for m in (sphere, grid):
         e = Edit([0], m.V[[0]] + [0.0, 0.1, 0.0], [len(m.V) - 1], m.V[[-1]])
-        c = DeformConfig(prior="tiny")
+        c = DeformConfig(prior="tiny", object_name="table")
         expected = (300, 0) if m is sphere else (300, 700)
         assert iterations_of(c, m, e) == expected
-        assert iterations_of(DeformConfig(prior="tiny", skip_second_stage=False), m, e)[1] == (1000 if m is sphere else 700)
-        assert iterations_of(DeformConfig(prior="tiny", stages="second"), m, e) == (0, 1000 if m is sphere else 700)
+        assert iterations_of(dataclasses.replace(c, skip_second_stage=False), m, e)[1] == (1000 if m is sphere else 700)
+        assert iterations_of(dataclasses.replace(c, stages="second"), m, e) == (0, 1000 if m is sphere else 700)
+
+
+def test_progress_total_leaves_out_the_second_stage_of_an_object_the_prior_does_not_know():
+    """An object the embedded prior has no category for: deform skips its SecondStage (skip_unknown), and the
+    panel's total says so before any model is loaded; --no-skip-unknown and a known name keep it. The real
+    run agrees (no SecondStage iteration)."""
+    from apap_mi.deform import deform
+    from apap_mi.edit import Edit
+    from apap_mi.editor.jobs import iterations_of
+
+    m = grid_mesh(4)
+    e = Edit([0], m.V[[0]] + [0.0, 0.1, 0.0], [len(m.V) - 1], m.V[[-1]])
+    horse = DeformConfig(prior="tiny", object_name="horse")
+    assert iterations_of(horse, m, e) == (300, 0)
+    assert iterations_of(dataclasses.replace(horse, skip_unknown=False), m, e) == (300, 700)
+    assert iterations_of(dataclasses.replace(horse, object_name="dining tables"), m, e) == (300, 700)
+    small = dataclasses.replace(horse, iters_first=3, iters_second=2, resolution=32, spp=1, frame_every=0)
+    with pytest.warns(UserWarning, match="no model of 'horse'"):
+        r = deform(m, e, small, progress=False)
+    assert iterations_of(small, m, e) == (3, 0) and r.history["stage"].count(2) == 0

@@ -82,10 +82,22 @@ def prepare_run(kind: str, edit_json: dict, mesh_path: Path, out: Path, override
 
 
 def iterations_of(config: DeformConfig, mesh: Mesh, edit) -> tuple[int, int]:
-    """(M, N): the iterations of each stage a run of ``config`` makes (0 for a stage it skips)."""
+    """(M, N): the iterations of each stage a run of ``config`` makes (0 for a stage it skips, as
+    ``deform.skipped_second_stage`` will: the preset's skip, or an object the embedded prior has no category for)."""
     c = config.resolved(mesh, edit)
     first = c.iters_first if c.optimises_first_stage else 0  # as deform's initial_state
-    return first, (c.iters_second if c.runs_second_stage and not c.preset_skips_second_stage else 0)
+    skips = c.preset_skips_second_stage or (c.skip_unknown and not _prior_knows(c))
+    return first, (c.iters_second if c.runs_second_stage and not skips else 0)
+
+
+def _prior_knows(config: DeformConfig) -> bool:
+    """Whether the run's prior will know the object (``Prior.knows_object``), without loading it: the embedded
+    prior matches the object name against its weights' categories; Stable Diffusion knows every object."""
+    if config.prior != "tiny":
+        return True
+    from apap_mi.prior.tiny import categories_of, match_category
+
+    return match_category(config.object_name, categories_of(config.model)) is not None
 
 
 @dataclass

@@ -391,6 +391,13 @@ def save_tiny(directory: str | Path, config: TinyPriorConfig, unet: UNet2DModel,
     (directory / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
 
 
+def categories_of(model: str | Path | None = None) -> tuple[str, ...]:
+    """The categories of the weights in ``model`` (None: the shipped ones), read from their config alone
+    (no network is built): what :attr:`TinyPrior.knows_object` will match an object name against."""
+    directory = Path(model) if model is not None else default_weights_dir()
+    return tuple(TinyPriorConfig.from_dict(json.loads((directory / CONFIG_FILE).read_text())["model"]).categories)
+
+
 def load_tiny(directory: str | Path) -> tuple[TinyPriorConfig, UNet2DModel]:
     """Read a directory written by :func:`save_tiny`; clear errors when files are missing or mismatched."""
     directory = Path(directory)
