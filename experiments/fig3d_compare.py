@@ -18,6 +18,7 @@ of the shown edits) into ``--out``, and user-study folders (ARAP vs Ours) beside
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -172,8 +173,32 @@ def run(args) -> tuple[dict, Path, Path | None]:
     common.write_study_items(root, tasks, root / "study_3d")
     rows = common.load_rows(root, tasks, ["source", *METHOD_KEYS])
     data = {"rows": rows, "settings": settings.describe(), "quick": args.quick, "size": size, "render_spp": spp,
-            "yaw2": args.yaw2, "zoom": args.zoom, "machine": common.machine(), "runs": str(root), "statuses": statuses}
+            "yaw2": args.yaw2, "zoom": args.zoom, "machine": common.machine(), "runs": str(root), "statuses": statuses,
+            "second_stage_iterations": second_stage_iterations(root, tasks)}
     return data, stem, figure
+
+
+def second_stage_iterations(root: Path, tasks) -> dict[str, int]:
+    """{edit: SecondStage iterations that Ours ran} from its runs' report.json (0 where a safeguard or the
+    preset skipped the stage, so the column shows the L_h result)."""
+    counts = {}
+    for t in tasks:
+        path = common.method_dir(root, t.id, "ours") / "report.json"
+        if path.is_file():
+            counts[t.id] = int(json.loads(path.read_text())["iterations"]["second"])
+    return counts
+
+
+def second_stage_note(counts: dict[str, int] | None) -> list[str]:
+    """A line saying on which shown edits Ours ran no SecondStage (none for a JSON without the counts)."""
+    if not counts:
+        return []
+    skipped = [task for task, n in counts.items() if n == 0]
+    if not skipped:
+        return [f"- Ours ran its SecondStage on all {len(counts)} edits."]
+    return [f"- Ours ran no SecondStage on {len(skipped)} of {len(counts)} edits ({', '.join(skipped)}): there its column "
+            "is the L_h result (the embedded preset's 3D row skips the SecondStage, `experiments/results/validation_3d.md`; "
+            "`--no-skip-second-stage` runs it)."]
 
 
 def report(data: dict, figure: Path | None) -> tuple[list[tuple[str, str]], list[dict]]:
@@ -186,6 +211,7 @@ def report(data: dict, figure: Path | None) -> tuple[list[tuple[str, str]], list
         f"turned by {data['yaw2']:g}° about +y; zoom = View 2 moved {data['zoom']:g}× closer to the midpoint of handle "
         "and target.",
         f"- User-study folders (3D, ARAP vs Ours): `{Path(data['runs']) / 'study_3d'}` ({common.finished_pairs(rows)} edits).",
+        *second_stage_note(data.get("second_stage_iterations")),
     ])
     sections = [("", f"![3D comparison]({figure.name})" if figure else "no finished edit to show"),
                 ("Edits shown", common.markdown_table(per_edit, COLUMNS)), ("Notes", notes)]
