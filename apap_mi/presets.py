@@ -112,7 +112,11 @@ _EMBEDDED = dict(sds_t_max=0.5, lr_second=3e-4, sds_draws=2, smooth_length=0.05,
 # In 2D, Large Steps' uniform Adam (one step normaliser for all of J: weakly pushed faces move less) at
 # lr 1e-3, and the gate: no SecondStage where the prior finds the L_h result within 10% as plausible as
 # the source (gate_validation.md: 8 validation 2D edits).
-_EMBEDDED_2D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, min_prior_gap=0.1)
+# Since then, in 2D, the delta denoising score against the source's renders in place of SDS (validation_dds.md:
+# on the same 8 edits as many wins against L_h only as SDS, 3 + 5 by Chamfer and family distance against 4 + 4,
+# no loss by the family distance, and the better means of family distance, 1 - IoU and GIQA; SDS kept the
+# better mean Chamfer).
+_EMBEDDED_2D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, min_prior_gap=0.1, sds_variant="dds")
 # In 3D, no SecondStage unless asked for (--no-skip-second-stage): on 8 validation 3D edits L_h alone was
 # closer to the intended shape than the SecondStage on 6 of them, and on 5 of the 8 any fraction of the
 # SecondStage's change took the shape farther away (validation_3d.md), so it is not a matter of step size.
@@ -120,8 +124,8 @@ _EMBEDDED_2D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, 
 # tell the edits it helped from those it harmed: gate_signals_3d.md).
 _EMBEDDED_3D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, skip_second_stage=True)
 _EMBEDDED_SOURCE = ("paper's schedule; SecondStage chosen on APAP-Synth validation edits (experiments/results/"
-                    "sds_strength.md, levers_validation.md, gate_validation.md, validation_3d.md); trust region: "
-                    "the IoU bar of outside_family.md")
+                    "sds_strength.md, levers_validation.md, gate_validation.md, validation_dds.md, validation_3d.md); trust "
+                    "region: the IoU bar of outside_family.md")
 
 PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "sd", "2d"): Preset(resolution=512, **_PAPER_2D),

@@ -86,7 +86,10 @@ class Method:
 _RUN_SECOND = (("skip_second_stage", False),)
 """Run the SecondStage where the preset skips it (the embedded prior in 3D): for the methods that measure it."""
 
-_V1 = (("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0)) + _RUN_SECOND
+_SDS = (("sds_variant", "sds"),)
+"""The paper's SDS in the SecondStage, where the 2D preset now uses DDS: for the methods whose runs measured SDS."""
+
+_V1 = (("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0)) + _RUN_SECOND + _SDS
 """The embedded preset's SecondStage before uniform Adam, the gate and, in 3D, the skip (v1)."""
 
 METHODS: dict[str, Method] = {m.key: m for m in (
@@ -103,7 +106,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # The embedded prior on an object it has no category for, run anyway (its default skips the SecondStage
     # there): the trust region holds its change back (experiments/results/outside_family.md).
     Method("ours_no_skip", "Ours (--no-skip-unknown: trust region)",
-           overrides=(("skip_unknown", False),) + _RUN_SECOND),
+           overrides=(("skip_unknown", False),) + _RUN_SECOND + _SDS),
     # The paper's SecondStage as it stands in the supplementary, whatever the prior's own preset says.
     Method("ours_paper", "Ours (paper's SecondStage)", overrides=(("preset", "paper"),)),
     # How strongly the SDS term acts (experiments/results/sds_strength.md): Adam normalises steps, so
@@ -121,7 +124,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # two (t, eps) draws per gradient and the Large Steps preconditioner on J.
     Method("ours_smooth", "Ours (t_max 0.5, lr2 3e-4, 2 draws, smooth 0.05)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05))
-           + _RUN_SECOND),
+           + _RUN_SECOND + _SDS),
     # A decreasing timestep schedule on top of the embedded preset of the time (v1, pinned as above; t_max
     # 0.5 falls to this at the end).
     Method("ours_anneal_0.25", "Ours (t_max 0.5 falling to 0.25)", overrides=_V1 + (("sds_t_max_end", 0.25),)),
@@ -129,20 +132,20 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # Large Steps' uniform Adam in the SecondStage: one step normaliser for all of J, so faces that SDS
     # pushes weakly (where L_h is flat) move proportionally less; it needs a larger lr than Adam.
     Method("ours_uadam_1e-3", "Ours (uniform Adam 1e-3)",
-           overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3)) + _RUN_SECOND),
+           overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3)) + _RUN_SECOND + _SDS),
     Method("ours_uadam_3e-3", "Ours (uniform Adam 3e-3)",
-           overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 3e-3)) + _RUN_SECOND),
+           overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 3e-3)) + _RUN_SECOND + _SDS),
     # ... and the gate: no SecondStage where the prior finds the L_h result within 10% as plausible as the source.
     Method("ours_uadam_gate", "Ours (uniform Adam + gate)",
            overrides=(("optimizer_second", "uniform_adam"), ("lr_second", 1e-3), ("min_prior_gap", 0.1))
-           + _RUN_SECOND),
+           + _RUN_SECOND + _SDS),
     # ... with four (t, eps) draws per SDS gradient instead of two: half the variance of each step.
-    Method("ours_draws_4", "Ours (4 SDS draws)", overrides=(("sds_draws", 4),) + _RUN_SECOND),
+    Method("ours_draws_4", "Ours (4 SDS draws)", overrides=(("sds_draws", 4),) + _RUN_SECOND + _SDS),
     # Handles (and anchors) grown into regions of radius 0.04 in 3D (the paper grows handles in 2D only, and
     # r = 0.01 is under one edge of the 3D APAP-Synth meshes): the SDS term then cannot pull a spike out at a
     # single pinned vertex. L_h only with the same regions is its baseline.
     Method("ours_region_0.04", "Ours (regions r 0.04)",
-           overrides=(("region_handles", True), ("region_radius", 0.04)) + _RUN_SECOND),
+           overrides=(("region_handles", True), ("region_radius", 0.04)) + _RUN_SECOND + _SDS),
     Method("lh_only_region_0.04", "Ours (L_h only, regions r 0.04)",
            overrides=(("stages", "first"), ("region_handles", True), ("region_radius", 0.04))),
     # The delta denoising score against the source's renders in place of SDS (Hertz et al. 2023): the prior's
@@ -154,7 +157,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
            overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
     Method("ours_smooth_nolora", "Ours (as above, no LoRA)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05),
-                      ("lora", False)) + _RUN_SECOND),
+                      ("lora", False)) + _RUN_SECOND + _SDS),
 )}
 """Every method the scripts compare, by key."""
 

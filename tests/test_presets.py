@@ -57,7 +57,8 @@ def test_embedded_preset_is_the_papers_schedule_with_its_own_second_stage():
     fields chosen on validation edits; Stable Diffusion keeps the paper's SecondStage (none of them)."""
     assert DEFAULT_PRESET["tiny"] == "embedded" and DEFAULT_PRESET["sd"] == "paper"
     second = {"lr_second", "sds_t_max", "sds_draws", "smooth_length", "trust_iou", "skip_unknown"}
-    validated = {"2d": {"optimizer_second", "min_prior_gap"},  # gate_validation.md: 8 validation 2D edits
+    validated = {"2d": {"optimizer_second", "min_prior_gap",  # gate_validation.md: 8 validation 2D edits
+                        "sds_variant"},  # validation_dds.md: the same 8
                  "3d": {"optimizer_second", "skip_second_stage"}}  # validation_3d.md: 8 validation 3D edits
     for dim in ("2d", "3d"):
         ours, paper = PRESETS[("embedded", "tiny", dim)], PRESETS[("paper", "tiny", dim)]
@@ -71,6 +72,7 @@ def test_embedded_preset_is_the_papers_schedule_with_its_own_second_stage():
         assert sd.optimizer_second == paper.optimizer_second == "adam"  # the paper's update rule
         assert sd.min_prior_gap == paper.min_prior_gap == 0.0  # the paper always runs the SecondStage
         assert not sd.skip_second_stage and not paper.skip_second_stage
+        assert sd.sds_variant == paper.sds_variant == "sds" and ours.sds_variant == ("dds" if dim == "2d" else "sds")
     with pytest.raises(Exception, match="no settings for --prior sd"):
         DeformConfig(prior="sd", preset="embedded").validate()
 
