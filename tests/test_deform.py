@@ -104,7 +104,7 @@ def test_second_stage_gradient_reaches_J_and_L_h_stays_bounded():
     from apap_mi.geometry import PoissonSystem
     from apap_mi.render import Renderer
 
-    cfg = DeformConfig(resolution=32, spp=2).resolved(m, e)
+    cfg = DeformConfig(resolution=32, spp=2, sds_variant="sds").resolved(m, e)  # DDS vanishes at the source's J_0
     used = prepare_edit(m, e, cfg)
     system = PoissonSystem(m.V, m.F, used.anchor_ids)
     term = _make_sds_term(Renderer(m, views="2d", resolution=32, spp=2), prior, cfg)
@@ -340,7 +340,7 @@ def test_non_finite_loss_stops_with_checkpoint(inputs):
     m, e, d = inputs
 
     class Exploding(type(_tiny_prior())):
-        def sds_loss(self, images, generator=None, progress=0.0):
+        def sds_loss(self, images, generator=None, progress=0.0, reference=None):
             return images.sum() * float("nan")
 
     prior = _tiny_prior()

@@ -453,7 +453,7 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
                                              "ours_tmax_0.5_lr2_3e-4", "lh_only", "arap"], (".md", ".csv", ".json")),
     ("synth_plausibility", "synth_plausibility_embedded", ["--name", "synth_plausibility_embedded", "--n-reference", "60",
                                                             "--edits-2d", "12", "--edits-3d", "0", "--methods", "ours",
-                                                            "ours_embedded_v1", "lh_only", "arap"], (".md", ".csv", ".json")),
+                                                            "lh_only", "arap"], (".md", ".csv", ".json")),
     ("synth_plausibility", "synth_plausibility_embedded_3d", ["--name", "synth_plausibility_embedded_3d", "--n-reference",
                                                                "60", "--edits-2d", "0", "--edits-3d", "12", "--methods",
                                                                "ours", "ours_embedded_v1", "ours_uadam_1e-3", "lh_only",

@@ -90,7 +90,8 @@ def test_second_stage_steps_with_the_chosen_rule():
     steps = {}
     for rule in ("adam", "uniform_adam"):
         cfg = DeformConfig(stages="second", iters_second=1, lr_second=lr, lora=False, resolution=24, spp=1,
-                           region_anchors=False, optimizer_second=rule, smooth_length=0.0, min_prior_gap=0.0)
+                           region_anchors=False, optimizer_second=rule, smooth_length=0.0, min_prior_gap=0.0,
+                           sds_variant="sds")  # DDS would vanish at J_0, the source: SDS pushes every face
         r = deform(m, e, cfg, prior=_tiny_prior(), progress=False)
         steps[rule] = (r.J - PoissonSystem(m.V, m.F, e.anchor_ids).J0).abs().flatten()
     for rule, step in steps.items():
