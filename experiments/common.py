@@ -108,7 +108,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours_no_skip", "Ours (--no-skip-unknown: trust region)",
            overrides=(("skip_unknown", False),) + _RUN_SECOND + _SDS),
     # ... and the same with the current 2D preset's delta denoising score (what --no-skip-unknown runs now in 2D).
-    Method("ours_no_skip_dds", "Ours (--no-skip-unknown, DDS: trust region)",
+    Method("ours_no_skip_dds", "Ours (DDS, --no-skip-unknown)",
            overrides=(("skip_unknown", False), ("sds_variant", "dds")) + _RUN_SECOND),
     # The paper's SecondStage as it stands in the supplementary, whatever the prior's own preset says.
     Method("ours_paper", "Ours (paper's SecondStage)", overrides=(("preset", "paper"),)),

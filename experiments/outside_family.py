@@ -158,6 +158,12 @@ def unscaled(root: Path, task_id: str, key: str = "ours_no_skip") -> np.ndarray 
     return V1 + (V - V1) / trust["alpha"]
 
 
+def trust_method(methods: list[str]) -> str:
+    """The first of ``methods`` that runs the SecondStage on unknown objects (``skip_unknown`` False), whose
+    trust region the figure's last column undoes; ``ours_no_skip`` when none does."""
+    return next((k for k in methods if ("skip_unknown", False) in common.METHODS[k].overrides), "ours_no_skip")
+
+
 def figure(root: Path, tasks: list, methods: list[str], path: Path, resolution: int = 160) -> Path | None:
     """Per case: the source, each method, and Alg. 1's SecondStage as it was before the trust region."""
     cells, labels = [], []
@@ -165,7 +171,7 @@ def figure(root: Path, tasks: list, methods: list[str], path: Path, resolution: 
         if not (root / t.id / "case.npz").is_file():
             continue
         inst = common.load_instance(root / t.id)
-        results = [common.load_result(root, t.id, k) for k in methods] + [unscaled(root, t.id)]
+        results = [common.load_result(root, t.id, k) for k in methods] + [unscaled(root, t.id, trust_method(methods))]
         cells.append(common.comparison_row(inst, results, resolution, with_target=False))
         labels.append(t.id.replace("_", "\n", 2))
     if not cells:
