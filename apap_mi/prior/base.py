@@ -128,7 +128,7 @@ class Prior(abc.ABC):
         schedule (``sds.t_max_end``). ``reference`` (images of the same shape, e.g. the source's renders
         from the same views over the same backgrounds) turns it into the delta denoising score
         (:func:`dds_gradient`): the same (t, eps) noises the reference too, and the gradient is the difference
-        of the two noise predictions. A prior that cannot (``supports_reference`` False) raises."""
+        of the two noise predictions. ``deform`` refuses 'dds' for a prior whose ``supports_reference`` is False."""
 
     def denoising_error(self, images: torch.Tensor, timesteps: int = 24,
                         generator: torch.Generator | None = None) -> torch.Tensor:

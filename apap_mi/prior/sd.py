@@ -318,8 +318,9 @@ class StableDiffusionPrior(Prior):
         """Scalar L_SDS of (B, 3, H, W) images in [0, 1]; d/dimages is the SDS gradient through the VAE.
 
         Random draws, in this order: t (``sample_timestep``), the VAE posterior sample, eps. With
-        ``reference`` (images of the same shape), it is encoded with the same posterior noise (:meth:`encode_pair`), noised with the same t and eps, and the gradient is the delta denoising score
-        (:func:`apap_mi.prior.base.dds_gradient`).
+        ``reference`` (images of the same shape), it is encoded with the same posterior noise
+        (:meth:`encode_pair`), noised with the same t and eps, and the gradient is the delta denoising
+        score (:func:`apap_mi.prior.base.dds_gradient`).
         """
         from diffusers.utils.torch_utils import randn_tensor
 
