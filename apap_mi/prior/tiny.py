@@ -394,8 +394,16 @@ def save_tiny(directory: str | Path, config: TinyPriorConfig, unet: UNet2DModel,
 def categories_of(model: str | Path | None = None) -> tuple[str, ...]:
     """The categories of the weights in ``model`` (None: the shipped ones), read from their config alone
     (no network is built): what :attr:`TinyPrior.knows_object` will match an object name against."""
-    directory = Path(model) if model is not None else default_weights_dir()
-    return tuple(TinyPriorConfig.from_dict(json.loads((directory / CONFIG_FILE).read_text())["model"]).categories)
+    return tuple(read_config(Path(model) if model is not None else default_weights_dir()).categories)
+
+
+def read_config(directory: Path) -> TinyPriorConfig:
+    """The model config in ``directory``'s config.json (written by :func:`save_tiny`), its format checked."""
+    cfg_path = directory / CONFIG_FILE
+    meta = json.loads(cfg_path.read_text())
+    if meta.get("format") != FORMAT_VERSION:
+        raise ValueError(f"{cfg_path}: format {meta.get('format')!r}, this version reads format {FORMAT_VERSION}")
+    return TinyPriorConfig.from_dict(meta["model"])
 
 
 def load_tiny(directory: str | Path) -> tuple[TinyPriorConfig, UNet2DModel]:
@@ -409,10 +417,7 @@ def load_tiny(directory: str | Path) -> tuple[TinyPriorConfig, UNet2DModel]:
             f"apap_mi/data/tiny_prior/; reinstall the package, or train new ones with "
             f"`apap-mi train-prior --out DIR` and pass that DIR's `final/` folder"
         )
-    meta = json.loads(cfg_path.read_text())
-    if meta.get("format") != FORMAT_VERSION:
-        raise ValueError(f"{cfg_path}: format {meta.get('format')!r}, this version reads format {FORMAT_VERSION}")
-    config = TinyPriorConfig.from_dict(meta["model"])
+    config = read_config(directory)
     unet = build_unet(config)
     state = load_file(str(w_path))
     try:
