@@ -413,11 +413,10 @@ def deform(
     (bitwise with ``config.deterministic``).
     """
     config = config or DeformConfig()
-    threads = config.torch_threads if config.torch_threads is not None else (1 if config.prior == "tiny" else None)
     previous = torch.get_num_threads()
     try:
-        if threads is not None:
-            torch.set_num_threads(threads)
+        if config.torch_threads is not None:
+            torch.set_num_threads(config.torch_threads)
         with _DrJitThreads(1 if config.deterministic else None):
             return _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration)
     finally:

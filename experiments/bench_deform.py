@@ -9,18 +9,27 @@ Alg. 1 runs with the embedded prior's preset (``apap_mi.presets``: the paper's M
 embedded prior's render resolution) unless flags reduce them. The table gives the LoRA time, each stage's
 total and its breakdown from ``report.json`` (solve / render / prior / backward / step), the whole
 ``deform`` call, and the peak resident memory of the process (``resource.getrusage``, which includes
-the interpreter, torch and Dr.Jit). Goals: 2D <= 5 min, 3D <= 10 min, <= 4 GB.
+the interpreter, torch and Dr.Jit). Goals: 2D <= 2 min, 3D <= 4 min, <= 4 GB.
 
-    python experiments/bench_deform.py                   # both cases, paper defaults
+``--compare`` runs several variants of the same edits side by side, interleaved (case by case, repeat
+by repeat), so that a shared, noisy machine slows them alike; a ratio table gives each variant's median
+wall time over the first variant's, per case. A variant is ``label:field=value[,field=value]`` with
+DeformConfig fields (values as JSON, else strings), e.g. ``threads1:torch_threads=1``.
+
+    python experiments/bench_deform.py                   # both cases, the embedded prior's defaults
     python experiments/bench_deform.py --quick           # 20 + 20 iterations, 5 LoRA steps (a check)
+    python experiments/bench_deform.py --cases 2d --compare threads1:torch_threads=1 threads2:torch_threads=2 \
+        --repeats 2 --name bench_threads                 # two settings, side by side
     python experiments/bench_deform.py --from-json experiments/results/bench_deform.json   # the table again
 
-Writes ``bench_deform.{md,json}`` (``bench_deform_quick.*`` with --quick) into ``--out``.
+Writes ``bench_deform.{md,json}`` (``bench_deform_quick.*`` with --quick; ``--name`` for another stem) into
+``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -29,14 +38,16 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from experiments import common  # noqa: E402
 from experiments.common import Column  # noqa: E402
 
 CASES = {"2d": ("table", 20000, "taller", "2d"), "3d": ("table", 20000, "taller", "3d")}
-GOALS = {"2d": 300.0, "3d": 600.0}
-"""Wall-time goals (seconds) of the whole deform call."""
+GOALS = {"2d": 120.0, "3d": 240.0}
+"""Wall-time goals (seconds) of the whole deform call (the embedded prior's issue: 2 and 4 minutes)."""
 MEMORY_GOAL_GB = 4.0
 QUICK = {"iters_first": 20, "iters_second": 20, "lora_steps": 5}
 BREAKDOWN = ("solve", "render", "prior", "backward", "step")
@@ -79,12 +90,12 @@ def child(args) -> int:
 
 
 def config_threads(config: dict):
-    """Torch threads during the optimisation: the config's, else deform's default (1 with the embedded prior)."""
+    """Torch threads during the optimisation: the config's, else deform's default (torch's own setting)."""
     if config.get("torch_threads") is not None:
         return config["torch_threads"]
     import torch
 
-    return 1 if config["prior"] == "tiny" else torch.get_num_threads()
+    return torch.get_num_threads()
 
 
 def parse(argv):
@@ -98,6 +109,10 @@ def parse(argv):
     p.add_argument("--frame-every", type=int, default=10, help="optim.gif frames as a user run writes them (default 10)")
     p.add_argument("--quick", action="store_true", help=f"reduced iterations {QUICK}")
     p.add_argument("--progress", action="store_true")
+    p.add_argument("--compare", nargs="+", type=parse_variant, metavar="LABEL:FIELD=VALUE,...",
+                   help="variants to run side by side (DeformConfig fields), the first one the reference of the ratios")
+    p.add_argument("--repeats", type=int, default=1, help="runs of each case and variant, interleaved (default 1)")
+    p.add_argument("--name", help="stem of the output files (default bench_deform, bench_deform_quick with --quick)")
     p.add_argument("--out", type=Path, default=common.RESULTS)
     p.add_argument("--child", choices=sorted(CASES), help=argparse.SUPPRESS)
     p.add_argument("--json", help=argparse.SUPPRESS)
@@ -106,14 +121,37 @@ def parse(argv):
     return p.parse_args(argv)
 
 
-def run_cases(args, settings: dict) -> list[dict]:
-    """Each case in a fresh process (so its peak memory is its own): the children's measurements."""
+def parse_variant(text: str) -> tuple[str, dict]:
+    """``label:field=value,...`` -> (label, {field: value}); values are read as JSON where they parse."""
+    from apap_mi.deform import DeformConfig
+
+    label, sep, body = text.partition(":")
+    if not sep or not label:
+        raise argparse.ArgumentTypeError(f"a variant is LABEL:FIELD=VALUE[,FIELD=VALUE], got {text!r}")
+    fields = {f.name for f in dataclasses.fields(DeformConfig)}
+    overrides = {}
+    for item in filter(None, body.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq or key not in fields:
+            raise argparse.ArgumentTypeError(f"{item!r} in {text!r}: expected FIELD=VALUE with a DeformConfig field")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    return label, overrides
+
+
+def run_cases(args, settings: dict, variants: list[tuple[str, dict]] | None = None) -> list[dict]:
+    """Each case (and variant, repeat) in a fresh process (so its peak memory is its own), interleaved:
+    the children's measurements, each with its "variant" label."""
     results = []
-    for case in args.cases:
+    jobs = [(case, label, extra) for _ in range(args.repeats) for case in args.cases
+            for label, extra in (variants or [(None, {})])]
+    for case, label, extra in jobs:
         with tempfile.TemporaryDirectory() as tmp:
             out_json = Path(tmp) / "bench.json"
             cmd = [sys.executable, str(Path(__file__).resolve()), "--child", case, "--json", str(out_json),
-                   "--settings", json.dumps(settings), "--frame-every", str(args.frame_every)]
+                   "--settings", json.dumps({**settings, **extra}), "--frame-every", str(args.frame_every)]
             if args.progress:
                 cmd.append("--progress")
             print(f"[bench_deform] {case}: {' '.join(cmd[2:4])} ...", flush=True)
@@ -123,8 +161,10 @@ def run_cases(args, settings: dict) -> list[dict]:
                 raise SystemExit(f"error: the {case} case failed:\n{proc.stderr if proc.stderr else ''}")
             r = json.loads(out_json.read_text())
             r["process_seconds"] = time.perf_counter() - t0
+        if label is not None:
+            r["variant"], r["variant_settings"] = label, extra
         results.append(r)
-        print(f"[bench_deform] {case}: {r['faces']} faces, deform {r['deform_seconds']:.0f} s, "
+        print(f"[bench_deform] {case}{'' if label is None else ' ' + label}: {r['faces']} faces, deform {r['deform_seconds']:.0f} s, "
               f"peak {r['peak_rss_gb']:.2f} GB", flush=True)
     return results
 
@@ -132,7 +172,7 @@ def run_cases(args, settings: dict) -> list[dict]:
 def table_row(r: dict) -> dict:
     """One line of the table from a child's measurements."""
     s = r["seconds"]
-    row = {"case": r["case"], "faces": r["faces"], "M": r["iterations"]["first"], "N": r["iterations"]["second"],
+    row = {"case": r["case"], **({"variant": r["variant"]} if "variant" in r else {}), "faces": r["faces"], "M": r["iterations"]["first"], "N": r["iterations"]["second"],
            "lora_steps": r["config"]["lora_steps"], "resolution": r["config"]["resolution"],
            "lora_s": (r["lora"] or {}).get("seconds"),
            "stage1_s": s.get("stage1", {}).get("total"), "stage2_s": s.get("stage2", {}).get("total"),
@@ -161,9 +201,36 @@ BREAKDOWN_COLUMNS = [Column("case", "case", "{}"), Column("load_1min", "load avg
     Column(f"s2_{k}", f"{k} s", "{:.1f}") for k in BREAKDOWN]
 
 
+VARIANT_COLUMN = Column("variant", "variant", "{}")
+RATIO_COLUMNS = [Column("case", "case", "{}"), VARIANT_COLUMN, Column("settings", "settings", "{}"),
+                 Column("runs", "runs", "{}"), Column("median_s", "median deform s", "{:.1f}"),
+                 Column("median_s2_per_iter", "median stage 2 s / iter", "{:.3f}"),
+                 Column("ratio", "wall time / first variant's", "{:.2f}")]
+
+
+def ratio_rows(rows: list[dict], variants: list[tuple[str, dict]]) -> list[dict]:
+    """Per case and variant: the median wall time and its ratio to the first variant's median."""
+    out = []
+    for case in dict.fromkeys(r["case"] for r in rows):
+        reference = None
+        for label, extra in variants:
+            mine = [r for r in rows if r["case"] == case and r.get("variant") == label]
+            median = float(np.median([r["total_s"] for r in mine]))
+            per_iter = [r["s2_per_iter"] for r in mine if r["s2_per_iter"] is not None]
+            reference = median if reference is None else reference
+            out.append({"case": case, "variant": label, "settings": extra or "-", "runs": len(mine),
+                        "median_s": median, "median_s2_per_iter": float(np.median(per_iter)) if per_iter else None,
+                        "ratio": median / reference})
+    return out
+
+
 def report(data: dict, frame_every: int) -> tuple[list[tuple[str, str]], dict]:
     """(sections of the Markdown, the JSON) of the measurements ``data`` (its "runs", settings, machine)."""
     rows = [table_row(r) for r in data["runs"]]
+    variants = [tuple(v) for v in data.get("variants") or []]
+    columns, breakdown = COLUMNS, BREAKDOWN_COLUMNS
+    if variants:
+        columns, breakdown = columns[:1] + [VARIANT_COLUMN] + columns[1:], breakdown[:1] + [VARIANT_COLUMN] + breakdown[1:]
     settings, machine, results = data["settings"], data["machine"], data["runs"]
     notes = "\n".join([
         f"- Prior: `{settings['prior']}` (weights {data['weights']}); settings beyond the paper's defaults: "
@@ -173,11 +240,14 @@ def report(data: dict, frame_every: int) -> tuple[list[tuple[str, str]], dict]:
         f"frames every {frame_every} iterations); building the edit is not included.",
         "- Peak memory: `ru_maxrss` of the process that ran the case (Python, torch, Dr.Jit and the mesh).",
         f"- Machine: {machine['processor']}, {machine['cpus']} CPUs, torch {machine['torch']}, "
-        f"torch threads during the optimisation {results[0]['torch_threads'] if results else '?'}; other processes "
-        "may share the CPUs (see the load average and the CPU share).",
-    ])
-    sections = [("", common.markdown_table(rows, COLUMNS)),
-                ("Stage 2 breakdown", common.markdown_table(rows, BREAKDOWN_COLUMNS)), ("Notes", notes)]
+        f"torch threads during the optimisation {sorted({r['torch_threads'] for r in results}) if results else '?'}; "
+        "other processes may share the CPUs (see the load average and the CPU share).",
+    ] + ([f"- Variants, run interleaved ({data.get('repeats', 1)} of each per case): "
+          + "; ".join(f"`{label}` {extra or 'the defaults'}" for label, extra in variants) + "."] if variants else []))
+    sections = [("", common.markdown_table(rows, columns)),
+                ("Stage 2 breakdown", common.markdown_table(rows, breakdown)), ("Notes", notes)]
+    if variants:
+        sections.insert(0, ("Side by side", common.markdown_table(ratio_rows(rows, variants), RATIO_COLUMNS)))
     return sections, {"rows": rows, **{k: v for k, v in data.items() if k != "rows"}}
 
 
@@ -196,10 +266,12 @@ def main(argv=None) -> int:
             if value is not None:
                 settings[name] = value
         fingerprint = common.RunSettings(prior=args.prior, model=args.model).fingerprint()
-        results = run_cases(args, settings)
+        results = run_cases(args, settings, args.compare)
         data = {"runs": results, "settings": settings, "weights": fingerprint, "quick": args.quick,
                 "goals": {"seconds": GOALS, "memory_gb": MEMORY_GOAL_GB}, "machine": common.machine()}
-        stem = args.out / ("bench_deform_quick" if args.quick else "bench_deform")
+        if args.compare:
+            data.update(variants=args.compare, repeats=args.repeats)
+        stem = args.out / (args.name or ("bench_deform_quick" if args.quick else "bench_deform"))
     sections, stored = report(data, args.frame_every)
     written = common.write_report(stem, "Benchmark: full APAP edits with the embedded prior", sections, stored)
     print(sections[0][1])

@@ -154,6 +154,9 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # The delta denoising score against the source's renders in place of SDS (Hertz et al. 2023): the prior's
     # pull on the source itself cancels, so the source is a fixed point and only the change from it is judged.
     Method("ours_dds", "Ours (DDS)", overrides=(("sds_variant", "dds"),) + _RUN_SECOND),
+    # ... with one (t, eps) draw per gradient instead of two: DDS has far less variance than SDS, and one draw
+    # halves the denoiser's batch (the 2D time bar).
+    Method("ours_dds_1draw", "Ours (DDS, 1 draw)", overrides=(("sds_variant", "dds"), ("sds_draws", 1)) + _RUN_SECOND),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
            + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",

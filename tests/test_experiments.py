@@ -396,6 +396,25 @@ def test_jobs_use_a_process_pool(tmp_path):
     assert all(s["ran"] == ["arap", "lh_only"] and not s["failed"] for s in statuses)
 
 
+def test_bench_deform_variants_parse_and_their_ratios_are_of_the_medians():
+    """--compare LABEL:FIELD=VALUE,...: JSON values, DeformConfig fields only; each variant's median wall
+    time over the first variant's, per case."""
+    import argparse
+
+    bench = script("bench_deform")
+    assert bench.parse_variant("t2:torch_threads=2,sds_variant=dds") == ("t2", {"torch_threads": 2, "sds_variant": "dds"})
+    assert bench.parse_variant("defaults:") == ("defaults", {})
+    for bad in ("no_label_or_colon", ":torch_threads=2", "x:threads=2", "x:torch_threads"):
+        with pytest.raises(argparse.ArgumentTypeError, match="FIELD=VALUE"):
+            bench.parse_variant(bad)
+    rows = [{"case": "2d", "variant": v, "total_s": s, "s2_per_iter": s / 100}
+            for v, s in (("a", 10.0), ("b", 6.0), ("a", 14.0), ("b", 8.0), ("a", 12.0), ("b", 100.0))]
+    ratios = {r["variant"]: r for r in bench.ratio_rows(rows, [("a", {}), ("b", {"torch_threads": 2})])}
+    assert ratios["a"]["median_s"] == 12.0 and ratios["a"]["ratio"] == 1.0 and ratios["a"]["runs"] == 3
+    assert ratios["b"]["median_s"] == 8.0 and ratios["b"]["ratio"] == pytest.approx(8 / 12)  # the outlier is ignored
+    assert ratios["b"]["median_s2_per_iter"] == pytest.approx(0.08)
+
+
 @pytest.mark.slow
 def test_bench_deform_quick(tmp_path):
     assert script("bench_deform").main(["--quick", "--prior", "none", "--cases", "2d", "--iters-first", "3",

@@ -201,6 +201,25 @@ def test_sds_gradient_reaches_a_larger_render_through_the_resize():
     assert not any(p.requires_grad for p in prior.unet.parameters())  # the prior itself is frozen
 
 
+def test_channels_last_weights_predict_what_the_contiguous_network_does():
+    """The prior keeps its UNet in channels_last (faster convolutions on a CPU); its predictions are the
+    contiguous network's to float32 rounding, and a different class (the negative control) is not."""
+    import copy
+
+    prior = TinyPrior.from_config(tiny_config(), seed=2, category="mug")
+    conv = prior.unet.conv_in.weight
+    assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
+    plain = copy.deepcopy(prior.unet).to(memory_format=torch.contiguous_format)
+    x_t = torch.randn(3, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    t = torch.tensor([10, 400, 900])
+    eps_c, eps_u = prior.predict_noise(x_t, t, prior.class_index("mug"))
+    with torch.no_grad():
+        want_c = plain(x_t, t, class_labels=torch.tensor([1, 1, 1])).sample
+        other = plain(x_t, t, class_labels=torch.tensor([0, 0, 0])).sample
+    torch.testing.assert_close(eps_c, want_c, rtol=0, atol=1e-5)
+    assert (eps_c - other).abs().max() > 1e-3 and (eps_c - eps_u).abs().max() > 1e-3
+
+
 def test_sds_rejects_wrong_shape():
     prior = TinyPrior.from_config(tiny_config())
     with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):

@@ -142,7 +142,8 @@ class TinyPrior(Prior):
     def _setup(self, config, unet, category, sds, device, lora=None) -> None:
         self.config = config
         self.device = torch.device(device)
-        self.unet = unet.to(self.device).eval()
+        # channels_last: oneDNN's convolutions run 10-20% faster on it on a CPU (experiments/bench_prior.py)
+        self.unet = unet.to(self.device, memory_format=torch.channels_last).eval()
         self.unet.requires_grad_(False)
         self.scheduler = build_scheduler(config)
         self.alphas_cumprod = self.scheduler.alphas_cumprod.to(self.device, torch.float32)
@@ -183,8 +184,12 @@ class TinyPrior(Prior):
         B = x_t.shape[0]
         t = torch.as_tensor(t, device=self.device, dtype=torch.long).expand(B)
         labels = torch.tensor([label] * B + [self.config.null_class] * B, device=self.device)
-        eps = self.unet(torch.cat([x_t, x_t]), torch.cat([t, t]), class_labels=labels).sample
+        eps = self._unet(torch.cat([x_t, x_t]), torch.cat([t, t]), labels)
         return eps[:B], eps[B:]
+
+    def _unet(self, x_t: torch.Tensor, t: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """The UNet's noise prediction, with x_t in the weights' memory format (channels_last)."""
+        return self.unet(x_t.contiguous(memory_format=torch.channels_last), t, class_labels=labels).sample
 
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
                  progress: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
@@ -271,7 +276,7 @@ class TinyPrior(Prior):
     # -- instance adaptation (Sec. 3.2) -----------------------------------------------------------------
     def _predict_for_label(self, z_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         labels = torch.full((z_t.shape[0],), self._label, device=z_t.device, dtype=torch.long)
-        return self.unet(z_t, t, class_labels=labels).sample
+        return self._unet(z_t, t, labels)
 
     def finetune(
         self,
