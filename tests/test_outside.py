@@ -115,7 +115,7 @@ def test_every_case(tmp_path):
     cases = outside.outside_cases("both")
     names = [c.name for c in cases]
     assert len(set(names)) == len(names)
-    assert sum(c.dim == "3d" for c in cases) >= 6 and sum(c.dim == "2d" for c in cases) >= 5
+    assert sum(c.dim == "3d" for c in cases) >= 6 and sum(c.dim == "2d" for c in cases) >= 10
     assert sum(c.dim == "3d" and c.mesh.colors is None for c in cases) >= 2
     assert {"animal", "figure", "tool", "scan", "image"} <= {c.kind for c in cases}
     for case in cases:

@@ -561,12 +561,87 @@ def fish_image_cases() -> list[OutsideCase]:
         description="both tips of the forked tail swung up about the tail's root, the head held")]
 
 
+def bird_image_cases() -> list[OutsideCase]:
+    """A songbird seen from the side (body, head, beak, a wing, tail, thin legs): the head tipped up."""
+    from shapely.geometry import Polygon
+
+    body = _union(_ellipse2(250, 262, 96, 58, -10), _ellipse2(340, 204, 40, 38), _limb2([(300, 240), (330, 215)], 50),
+                  Polygon([(372, 190), (428, 204), (372, 218)]), Polygon([(170, 250), (66, 222), (76, 282), (170, 292)]),
+                  _limb2([(240, 310), (236, 384)], 9), _limb2([(276, 310), (281, 384)], 9),
+                  _ellipse2(236, 388, 18, 6), _ellipse2(283, 388, 18, 6))
+    wing = _ellipse2(236, 250, 78, 30, 12)
+    image = _draw((512, 512), [(body, (0.55, 0.35, 0.25)), (wing, (0.3, 0.22, 0.18))])
+    return [_image_case(
+        "bird_image_head_up", "sparrow", image,
+        handles_px=[(428, 204)], pivot_px=(318, 232), sign=1.0, fraction=0.06,
+        anchors_px=[(236, 390), (283, 390)],
+        description="the head and beak tipped up about the neck, the feet held")]
+
+
+def giraffe_image_cases() -> list[OutsideCase]:
+    """A giraffe seen from the side (body, four long legs, a long neck, head with horns, tail): the head lowered."""
+    legs = [_limb2([(x0, 270), (x1, 446)], 20) for x0, x1 in ((148, 144), (182, 188), (282, 278), (314, 320))]
+    hooves = [_ellipse2(x, 448, 13, 7) for x in (144, 188, 278, 320)]
+    neck = _limb2([(300, 228), (382, 96)], 38)
+    head = _union(_ellipse2(402, 82, 40, 19, 18), _limb2([(390, 66), (384, 42)], 7), _limb2([(402, 66), (400, 42)], 7))
+    body = _union(_ellipse2(232, 244, 108, 50, -6), neck, head, _limb2([(126, 232), (104, 320)], 7), *legs, *hooves)
+    image = _draw((512, 512), [(body, (0.86, 0.64, 0.3))])
+    return [_image_case(
+        "giraffe_image_head_down", "giraffe", image,
+        handles_px=[(440, 96)], pivot_px=(300, 228), sign=-1.0, fraction=0.07,
+        anchors_px=[(144, 452), (188, 452), (278, 452), (320, 452)], anchors_per_point=1,
+        description="the neck and head swung forward and down about the shoulders, the four hooves held")]
+
+
+def guitar_image_cases() -> list[OutsideCase]:
+    """An acoustic guitar standing upright (two-lobed body, neck, headstock): the neck leaned to one side."""
+    body = _union(_ellipse2(256, 362, 96, 92), _ellipse2(256, 252, 72, 66), _limb2([(256, 200), (256, 76)], 26),
+                  _ellipse2(256, 52, 20, 34))
+    guard = _ellipse2(286, 300, 26, 34, -20)
+    image = _draw((512, 512), [(body, (0.78, 0.52, 0.25)), (guard, (0.25, 0.15, 0.1))])
+    return [_image_case(
+        "guitar_image_neck_lean", "guitar", image,
+        handles_px=[(256, 19)], pivot_px=(256, 196), sign=1.0, fraction=0.06,
+        anchors_px=[(256, 452), (200, 430), (312, 430)], anchors_per_point=1,
+        description="the neck and headstock leaned left about the neck's joint, the bottom of the body held")]
+
+
+def lizard_image_cases() -> list[OutsideCase]:
+    """A lizard seen from above (body, head, four bent legs, a long tail): the tail swung to one side."""
+    legs = [_limb2([(x0, y0), (x1, y1), (x2, y2)], 12) for (x0, y0), (x1, y1), (x2, y2) in (
+        ((300, 246), (322, 196), (348, 184)), ((300, 266), (322, 316), (348, 328)),
+        ((210, 246), (192, 196), (166, 184)), ((210, 266), (192, 316), (166, 328)))]
+    body = _union(_ellipse2(256, 256, 82, 30), _ellipse2(356, 256, 36, 22), _limb2([(190, 256), (120, 250), (56, 226)], 16),
+                  *legs)
+    image = _draw((512, 512), [(body, (0.35, 0.55, 0.3))])
+    return [_image_case(
+        "lizard_image_tail_swing", "lizard", image,
+        handles_px=[(50, 224)], pivot_px=(186, 256), sign=-1.0, fraction=0.08,
+        anchors_px=[(348, 184), (348, 328), (166, 184), (166, 328)], anchors_per_point=1,
+        description="the tail swung sideways about its root, the four feet held")]
+
+
+def elephant_image_cases() -> list[OutsideCase]:
+    """An elephant seen from the side (body, four thick legs, head, ear, trunk, tail): the trunk raised."""
+    legs = [_limb2([(x, 280), (x, 420)], 42) for x in (150, 200, 282, 326)]
+    body = _union(_ellipse2(236, 236, 122, 78), _ellipse2(356, 196, 56, 54), _limb2([(392, 220), (418, 292), (408, 366)], 26),
+                  _limb2([(116, 226), (100, 300)], 7), *legs)
+    ear = _ellipse2(334, 204, 34, 50, 8)
+    image = _draw((512, 512), [(body, (0.55, 0.55, 0.58)), (ear, (0.45, 0.45, 0.5))])
+    return [_image_case(
+        "elephant_image_trunk_up", "elephant", image,
+        handles_px=[(408, 378)], pivot_px=(396, 228), sign=1.0, fraction=0.08,
+        anchors_px=[(150, 440), (200, 440), (282, 440), (326, 440)], anchors_per_point=1,
+        description="the trunk swung forward and up about its root, the four feet held")]
+
+
 # ----------------------------------------------------------------------------------------------
 # All cases, on disk
 
 
 BUILDERS_3D = (quadruped_cases, rabbit_cases, figure_cases, hammer_cases, cactus_cases, scan_cases)
-BUILDERS_2D = (horse_image_cases, cat_image_cases, figure_image_cases, wrench_image_cases, fish_image_cases)
+BUILDERS_2D = (horse_image_cases, cat_image_cases, figure_image_cases, wrench_image_cases, fish_image_cases,
+               bird_image_cases, giraffe_image_cases, guitar_image_cases, lizard_image_cases, elephant_image_cases)
 
 
 def outside_cases(dim: str) -> list[OutsideCase]:
