@@ -116,7 +116,11 @@ _EMBEDDED = dict(sds_t_max=0.5, lr_second=3e-4, sds_draws=2, smooth_length=0.05,
 # on the same 8 edits as many wins against L_h only as SDS, 3 + 5 by Chamfer and family distance against 4 + 4,
 # no loss by the family distance, and the better means of family distance, 1 - IoU and GIQA; SDS kept the
 # better mean Chamfer).
-_EMBEDDED_2D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, min_prior_gap=0.1, sds_variant="dds")
+# With DDS, one (t, eps) draw per gradient: DDS has far less variance than SDS, and on the same 8 edits one draw
+# won as often or more against L_h only (4 + 5 by Chamfer and family distance, 1 loss, against 3 + 5 and 2 losses
+# for two draws; validation_dds_draws.md) with half the denoiser's batch (the 2D time bar).
+_EMBEDDED_2D = dict(_EMBEDDED, optimizer_second="uniform_adam", lr_second=1e-3, min_prior_gap=0.1, sds_variant="dds",
+                    sds_draws=1)
 # In 3D, no SecondStage unless asked for (--no-skip-second-stage): on 8 validation 3D edits L_h alone was
 # closer to the intended shape than the SecondStage on 6 of them, and on 5 of the 8 any fraction of the
 # SecondStage's change took the shape farther away (validation_3d.md), so it is not a matter of step size.

@@ -86,8 +86,13 @@ class Method:
 _RUN_SECOND = (("skip_second_stage", False),)
 """Run the SecondStage where the preset skips it (the embedded prior in 3D): for the methods that measure it."""
 
-_SDS = (("sds_variant", "sds"),)
-"""The paper's SDS in the SecondStage, where the 2D preset now uses DDS: for the methods whose runs measured SDS."""
+_TWO_DRAWS = (("sds_draws", 2),)
+"""Two (t, eps) draws per gradient, as the embedded preset had in 2D until it took one with DDS: for the methods
+whose runs were made with two."""
+
+_SDS = (("sds_variant", "sds"),) + _TWO_DRAWS
+"""The paper's SDS in the SecondStage, where the 2D preset now uses DDS (with two draws, as then): for the methods
+whose runs measured SDS."""
 
 _V1 = (("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0)) + _RUN_SECOND + _SDS
 """The embedded preset's SecondStage before uniform Adam, the gate and, in 3D, the skip (v1)."""
@@ -109,7 +114,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
            overrides=(("skip_unknown", False),) + _RUN_SECOND + _SDS),
     # ... and the same with the current 2D preset's delta denoising score (what --no-skip-unknown runs now in 2D).
     Method("ours_no_skip_dds", "Ours (DDS, --no-skip-unknown)",
-           overrides=(("skip_unknown", False), ("sds_variant", "dds")) + _RUN_SECOND),
+           overrides=(("skip_unknown", False), ("sds_variant", "dds")) + _TWO_DRAWS + _RUN_SECOND),
     # The paper's SecondStage as it stands in the supplementary, whatever the prior's own preset says.
     Method("ours_paper", "Ours (paper's SecondStage)", overrides=(("preset", "paper"),)),
     # How strongly the SDS term acts (experiments/results/sds_strength.md): Adam normalises steps, so
@@ -153,14 +158,14 @@ METHODS: dict[str, Method] = {m.key: m for m in (
            overrides=(("stages", "first"), ("region_handles", True), ("region_radius", 0.04))),
     # The delta denoising score against the source's renders in place of SDS (Hertz et al. 2023): the prior's
     # pull on the source itself cancels, so the source is a fixed point and only the change from it is judged.
-    Method("ours_dds", "Ours (DDS)", overrides=(("sds_variant", "dds"),) + _RUN_SECOND),
+    Method("ours_dds", "Ours (DDS)", overrides=(("sds_variant", "dds"),) + _TWO_DRAWS + _RUN_SECOND),
     # ... with one (t, eps) draw per gradient instead of two: DDS has far less variance than SDS, and one draw
     # halves the denoiser's batch (the 2D time bar).
     Method("ours_dds_1draw", "Ours (DDS, 1 draw)", overrides=(("sds_variant", "dds"), ("sds_draws", 1)) + _RUN_SECOND),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
-           + _RUN_SECOND),
+           + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",
-           overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
+           overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0), ("lora", False)) + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_smooth_nolora", "Ours (as above, no LoRA)",
            overrides=(("sds_t_max", 0.5), ("lr_second", 3e-4), ("sds_draws", 2), ("smooth_length", 0.05),
                       ("lora", False)) + _RUN_SECOND + _SDS),

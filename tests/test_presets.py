@@ -56,14 +56,16 @@ def test_embedded_preset_is_the_papers_schedule_with_its_own_second_stage():
     """The embedded prior's default keeps the paper's schedule and regions and changes only the SecondStage
     fields chosen on validation edits; Stable Diffusion keeps the paper's SecondStage (none of them)."""
     assert DEFAULT_PRESET["tiny"] == "embedded" and DEFAULT_PRESET["sd"] == "paper"
-    second = {"lr_second", "sds_t_max", "sds_draws", "smooth_length", "trust_iou", "skip_unknown"}
+    second = {"lr_second", "sds_t_max", "smooth_length", "trust_iou", "skip_unknown"}
     validated = {"2d": {"optimizer_second", "min_prior_gap",  # gate_validation.md: 8 validation 2D edits
                         "sds_variant"},  # validation_dds.md: the same 8
-                 "3d": {"optimizer_second", "skip_second_stage"}}  # validation_3d.md: 8 validation 3D edits
+                 "3d": {"optimizer_second", "skip_second_stage", "sds_draws"}}  # validation_3d.md: 8 validation 3D edits
     for dim in ("2d", "3d"):
         ours, paper = PRESETS[("embedded", "tiny", dim)], PRESETS[("paper", "tiny", dim)]
         changed = {f for f in FIELDS if getattr(ours, f) != getattr(paper, f)}
         assert changed == second | validated[dim], dim
+        # two (t, eps) draws with SDS (levers_validation.md), one with DDS in 2D (validation_dds_draws.md)
+        assert ours.sds_draws == (1 if dim == "2d" else 2)
         assert ours.skip_second_stage == (dim == "3d") and ours.optimizer_second == "uniform_adam"
         sd = PRESETS[("paper", "sd", dim)]
         assert (sd.sds_draws, sd.smooth_length, sd.trust_iou, sd.lr_second, sd.sds_t_max, sd.skip_unknown) == (
