@@ -415,6 +415,18 @@ def test_bench_deform_variants_parse_and_their_ratios_are_of_the_medians():
     assert ratios["b"]["median_s2_per_iter"] == pytest.approx(0.08)
 
 
+def test_bench_embedded_unet_times_every_variant_against_the_contiguous_one_thread_call(tmp_path):
+    assert script("bench_embedded_unet").main(["--batches", "2", "--repeats", "2", "--calls", "1",
+                                               "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "bench_embedded_unet.json").read_text())
+    assert {(r["layout"], r["threads"]) for r in data["rows"]} == {(a, b) for a in ("contiguous", "channels_last")
+                                                                    for b in (1, 2)}
+    assert all(len(r["seconds"]) == 2 and min(r["seconds"]) > 0 for r in data["runs"])
+    ref = next(r for r in data["rows"] if r["layout"] == "contiguous" and r["threads"] == 1)
+    assert ref["ratio"] == 1.0 and all(r["ratio"] > 0 for r in data["rows"])
+    _regenerates("bench_embedded_unet", tmp_path, "bench_embedded_unet", [], suffixes=(".md", ".json"))
+
+
 @pytest.mark.slow
 def test_bench_deform_quick(tmp_path):
     assert script("bench_deform").main(["--quick", "--prior", "none", "--cases", "2d", "--iters-first", "3",
