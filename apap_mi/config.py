@@ -188,7 +188,7 @@ class DeformConfig:
     """Drop connected components that hold no anchor instead of stopping with an error."""
     torch_threads: int | None = None
     """Torch intra-op threads during the run; None -> torch's own setting (one per core). On 2 cores, two
-    threads made a 2D edit with the embedded prior 13% faster than one (``results/bench_threads.md``)."""
+    threads made a 2D edit with the embedded prior faster than one (``results/bench_deform.md``)."""
     deterministic: bool = False
     """Run Dr.Jit on one thread so the render gradients (float atomics) always sum in the same order:
     runs are then bitwise reproducible and --resume continues to exactly the uninterrupted result.

@@ -754,10 +754,12 @@ def _make_sds_term(renderer, prior, config: DeformConfig, V_source=None):
     """L_SDS(R(V, C_i)) for a view sampled uniformly per iteration, over a random background; the prior
     is told how far the SecondStage has come (for a timestep schedule, ``SDSConfig.t_max_end``). With
     ``config.sds_variant`` 'dds', ``V_source`` (the source's vertices) is rendered from the same view over
-    the same background with the same samples, as the reference of the delta denoising score."""
+    the same background with the same samples, as the reference of the delta denoising score, by a twin
+    of ``renderer`` (:meth:`Renderer.twin`: its scene keeps the source, so no iteration rebuilds it)."""
     if config.sds_variant == "dds" and V_source is None:
         raise ValueError("sds_variant 'dds' needs the source's vertices (V_source)")
     V_ref = torch.as_tensor(V_source, dtype=torch.float32) if config.sds_variant == "dds" else None
+    source_renderer = renderer.twin() if V_ref is not None else None
 
     def sds_term(V: torch.Tensor, it: int, gen: torch.Generator, timer) -> torch.Tensor:
         view = int(torch.randint(renderer.num_views, (1,), generator=gen))
@@ -768,8 +770,8 @@ def _make_sds_term(renderer, prior, config: DeformConfig, V_source=None):
             rgb, _ = renderer(V.float(), view=view, seed=render_seed, background=background.to(V.device), need_mask=False)
             if V_ref is not None:
                 with torch.no_grad():
-                    ref, _ = renderer(V_ref.to(V.device), view=view, seed=render_seed,
-                                      background=background.to(V.device), need_mask=False)
+                    ref, _ = source_renderer(V_ref.to(V.device), view=view, seed=render_seed,
+                                             background=background.to(V.device), need_mask=False)
                 reference = ref.permute(2, 0, 1)[None].to(config.device)
         with timer("prior"):
             image = rgb.permute(2, 0, 1)[None].to(config.device)

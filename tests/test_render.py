@@ -289,6 +289,39 @@ def test_deterministic_and_backward_after_other_renders(square_renderer):
     assert not torch.equal(other, rgb_a)  # the seed does change the samples
 
 
+def test_twin_renders_what_the_renderer_does_and_held_positions_still_take_a_new_background(square_renderer):
+    """Renderer.twin() gives the same images for the same positions and seed. A render without gradients
+    of the positions a scene already holds leaves its vertices alone (no rebuild) but still shows the new
+    background, and renders of other positions (with or without gradients, image or mask) in between are
+    never mistaken for them."""
+    mesh, renderer = square_renderer
+    V0 = torch.tensor(mesh.V, dtype=torch.float32)
+    V1 = V0 * 1.15
+    twin = renderer.twin()
+    assert (twin.resolution, twin.spp, twin.look, twin.views) == (renderer.resolution, renderer.spp, renderer.look,
+                                                                 renderer.views)
+    with torch.no_grad():
+        blue, _ = twin(V0, seed=5, background=BLUE, need_mask=False)
+        white, _ = twin(V0, seed=5, background=(1.0, 1.0, 1.0), need_mask=False)  # positions held: skipped
+        ref_blue, ref_mask = renderer(V0, seed=5, background=BLUE)
+        ref_white, _ = renderer(V0, seed=5, background=(1.0, 1.0, 1.0), need_mask=False)
+    torch.testing.assert_close(blue, ref_blue, rtol=0, atol=1e-6)
+    torch.testing.assert_close(white, ref_white, rtol=0, atol=1e-6)
+    assert (white - blue).abs().max() > 0.5  # the background did change (negative control)
+
+    # other positions in between, with gradients and without, then V0 again: V0's images and mask
+    V = V1.clone().requires_grad_()
+    rgb1, _ = twin(V, seed=5, background=BLUE)
+    rgb1.sum().backward()
+    with torch.no_grad():
+        again, _ = twin(V0, seed=5, background=BLUE, need_mask=False)
+        twin(V1, seed=5, background=BLUE, need_mask=False)  # the image scene moves, the mask scene keeps V1's
+        _, mask0 = twin(V0, seed=5, background=BLUE)
+    torch.testing.assert_close(again, ref_blue, rtol=0, atol=1e-6)
+    torch.testing.assert_close(mask0, ref_mask, rtol=0, atol=1e-6)
+    assert (rgb1.detach() - ref_blue).abs().max() > 0.1  # V1 does look different
+
+
 def test_no_kernel_recompilation_across_iterations():
     """After one pass over the views, iterations with new positions, seeds and background colours
     launch only kernels Dr.Jit already holds in memory."""

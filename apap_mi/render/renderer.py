@@ -280,8 +280,23 @@ class Renderer:
         self._mask_params = mi.traverse(self._mask_scene)
         self._state: _CallState | None = None  # state the scenes are in now
         self._pending: _CallState | None = None  # handed to the wrapped function
+        # The positions each scene holds from a render without gradients (None: other or unknown ones).
+        # Rendering the same positions again then leaves the vertices, and so the scene's acceleration
+        # structure, as they are (see twin()).
+        self._primal_vertices: dict[str, torch.Tensor | None] = {"image": None, "mask": None}
 
     # ------------------------------------------------------------------------------------------
+    def twin(self) -> "Renderer":
+        """Another renderer of the same mesh with the same settings and scenes of its own.
+
+        Every change of the vertices rebuilds a scene's acceleration structure. A render of other
+        positions between a render and its backward pass also costs two more rebuilds: the backward
+        pass puts the scenes back first. So fixed positions rendered beside moving ones (the source
+        beside the deformed mesh, for the delta denoising score) are rendered by a twin: it builds
+        their structure once, and the same image follows from the same positions and seed."""
+        return Renderer(self.mesh, views=self.views, resolution=self.resolution, spp=self.spp, look=self.look,
+                        variant=self.variant, integrator=self.integrator, two_sided=self.two_sided)
+
     @property
     def num_views(self) -> int:
         return len(self.views)
@@ -353,15 +368,23 @@ class Renderer:
     # ------------------------------------------------------------------------------------------
     # Dr.Jit side
 
-    def _set_state(self, positions, background, render_mask: bool) -> None:
+    def _set_state(self, positions, background, render_mask: bool, image_vertices: bool = True,
+                   mask_vertices: bool = True) -> None:
+        """Put ``positions`` into the image scene (where ``image_vertices``) and, with ``render_mask``,
+        into the mask scene (where ``mask_vertices``), and the background into the image scene."""
         mi = self._mi
-        self._params["mesh.vertex_positions"] = positions
+        if image_vertices:
+            self._params["mesh.vertex_positions"] = positions
         if self.look == "unlit":
             self._params["bg.radiance.value"] = mi.Color3f(*background)
         self._params.update()
-        if render_mask:  # else leave it: updating rebuilds its acceleration structure
+        if render_mask and mask_vertices:  # else leave it: updating rebuilds its acceleration structure
             self._mask_params["mesh.vertex_positions"] = positions
             self._mask_params.update()
+        if image_vertices:
+            self._primal_vertices["image"] = None
+        if render_mask and mask_vertices:
+            self._primal_vertices["mask"] = None
 
     def _render_drjit(self, Vs):
         """Inside dr.wrap: ``Vs`` is an AD-attached (V, 3) mi.TensorXf; the rest is in ``_pending``."""
@@ -380,8 +403,13 @@ class Renderer:
 
     def _render_primal(self, Vs: torch.Tensor, view: int, seed: int, background, render_mask: bool):
         mi = self._mi
+        held = {k: v is not None and v.shape == Vs.shape and bool(torch.equal(v, Vs)) for k, v in self._primal_vertices.items()}
         positions = mi.Float(Vs.reshape(-1))
-        self._set_state(positions, background, render_mask)
+        self._set_state(positions, background, render_mask, image_vertices=not held["image"],
+                        mask_vertices=not held["mask"])
+        self._primal_vertices["image"] = Vs.clone()
+        if render_mask:
+            self._primal_vertices["mask"] = Vs.clone()
         self._state = None
         rgb = mi.render(self._scene, sensor=view, spp=self.spp, seed=seed).torch()
         mask = None
