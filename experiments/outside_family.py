@@ -24,6 +24,7 @@ Writes ``outside_family.{md,csv,json}`` and ``outside_family_{2d,3d}.png`` into 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from dataclasses import dataclass
@@ -77,12 +78,17 @@ class OutsideTask(common.FileTask):
 
 def tasks_for(dim: str, folder: Path, limit: int | None, names: list[str] | None = None) -> list:
     """The cases of :mod:`apap_mi.synth.outside` written as mesh + edit files, as ``apap-mi deform`` reads them."""
-    from apap_mi.synth.outside import write_cases
+    from apap_mi.synth import outside
 
-    if not (folder / "cases.json").is_file():
-        write_cases(folder, dim)
-    cases = json.loads((folder / "cases.json").read_text())
-    cases = cases["cases"] if isinstance(cases, dict) else cases
+    index = folder / "cases.json"
+    # The files are rebuilt when the cases' code changed (a case added, an edit moved): its hash is the key.
+    key = hashlib.sha256(Path(outside.__file__).read_bytes()).hexdigest()[:16]
+    cases = json.loads(index.read_text()) if index.is_file() else None
+    if not isinstance(cases, dict) or cases.get("built_by") != key:
+        outside.write_cases(folder, dim)
+        cases = {"cases": json.loads(index.read_text())["cases"], "built_by": key}
+        index.write_text(json.dumps(cases, indent=2) + "\n")
+    cases = cases["cases"]
     tasks = [OutsideTask(str(folder / c["mesh"]), str(folder / c["edit"]), c.get("object_name"), name=f"{dim}_{c['name']}")
              for c in cases if not names or c["name"] in names]
     return tasks[:limit] if limit else tasks

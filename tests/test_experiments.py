@@ -387,6 +387,30 @@ def test_outside_family_quick(shared):
     assert (out / "outside_family_quick_2d.png").is_file()
 
 
+def test_outside_cases_on_disk_are_rebuilt_when_their_code_changes(tmp_path, monkeypatch):
+    """outside_family.tasks_for writes the cases once and reuses them, until the hash of the code that
+    builds them (apap_mi.synth.outside) differs from the one the files were built by."""
+    from apap_mi.synth import outside
+
+    mod = script("outside_family")
+    built = []
+
+    def fake_write_cases(folder, dim):
+        built.append(dim)
+        (folder / "cases.json").parent.mkdir(parents=True, exist_ok=True)
+        entry = {"name": f"case{len(built)}", "mesh": "m.obj", "edit": "e.json", "object_name": "thing"}
+        (folder / "cases.json").write_text(json.dumps({"cases": [entry]}))
+
+    monkeypatch.setattr(outside, "write_cases", fake_write_cases)
+    first = mod.tasks_for("2d", tmp_path, None)
+    again = mod.tasks_for("2d", tmp_path, None)
+    assert built == ["2d"] and [t.id for t in first] == [t.id for t in again] == ["2d_case1"]
+    index = json.loads((tmp_path / "cases.json").read_text())
+    index["built_by"] = "older code"
+    (tmp_path / "cases.json").write_text(json.dumps(index))
+    assert [t.id for t in mod.tasks_for("2d", tmp_path, None)] == ["2d_case2"] and built == ["2d", "2d"]
+
+
 @pytest.mark.slow
 def test_jobs_use_a_process_pool(tmp_path):
     tasks = common.synth_tasks("2d", 2, ["stool", "vase"], planar_vertices=400)
