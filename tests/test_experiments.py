@@ -521,7 +521,7 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     ("synth_plausibility", "validation_dds_draws", ["--split", "validation", "--edits-2d", "8", "--edits-3d", "0",
                                                      "--name", "validation_dds_draws", "--n-reference", "60", "--methods",
                                                      "ours_dds_1draw", "ours_dds", "lh_only", "arap"], (".md", ".csv", ".json")),
-    ("synth_plausibility", "validation_dds_3d", ["--split", "validation", "--edits-2d", "0", "--edits-3d", "4", "--name",
+    ("synth_plausibility", "validation_dds_3d", ["--split", "validation", "--edits-2d", "0", "--edits-3d", "8", "--name",
                                                   "validation_dds_3d", "--n-reference", "60", "--methods", "ours_dds",
                                                   "lh_only"], (".md", ".csv", ".json")),
     ("synth_plausibility", "gate_validation", ["--split", "validation", "--edits-2d", "8", "--edits-3d", "0", "--name",
