@@ -164,7 +164,8 @@ def run_cases(args, settings: dict, variants: list[tuple[str, dict]] | None = No
         if label is not None:
             r["variant"], r["variant_settings"] = label, extra
         results.append(r)
-        print(f"[bench_deform] {case}{'' if label is None else ' ' + label}: {r['faces']} faces, deform {r['deform_seconds']:.0f} s, "
+        name = case if label is None else f"{case} {label}"
+        print(f"[bench_deform] {name}: {r['faces']} faces, deform {r['deform_seconds']:.0f} s, "
               f"peak {r['peak_rss_gb']:.2f} GB", flush=True)
     return results
 
@@ -172,7 +173,8 @@ def run_cases(args, settings: dict, variants: list[tuple[str, dict]] | None = No
 def table_row(r: dict) -> dict:
     """One line of the table from a child's measurements."""
     s = r["seconds"]
-    row = {"case": r["case"], **({"variant": r["variant"]} if "variant" in r else {}), "faces": r["faces"], "M": r["iterations"]["first"], "N": r["iterations"]["second"],
+    row = {"case": r["case"], **({"variant": r["variant"]} if "variant" in r else {}), "faces": r["faces"],
+           "M": r["iterations"]["first"], "N": r["iterations"]["second"],
            "lora_steps": r["config"]["lora_steps"], "resolution": r["config"]["resolution"],
            "lora_s": (r["lora"] or {}).get("seconds"),
            "stage1_s": s.get("stage1", {}).get("total"), "stage2_s": s.get("stage2", {}).get("total"),
@@ -230,7 +232,8 @@ def report(data: dict, frame_every: int) -> tuple[list[tuple[str, str]], dict]:
     variants = [tuple(v) for v in data.get("variants") or []]
     columns, breakdown = COLUMNS, BREAKDOWN_COLUMNS
     if variants:
-        columns, breakdown = columns[:1] + [VARIANT_COLUMN] + columns[1:], breakdown[:1] + [VARIANT_COLUMN] + breakdown[1:]
+        columns = columns[:1] + [VARIANT_COLUMN] + columns[1:]
+        breakdown = breakdown[:1] + [VARIANT_COLUMN] + breakdown[1:]
     settings, machine, results = data["settings"], data["machine"], data["runs"]
     notes = "\n".join([
         f"- Prior: `{settings['prior']}` (weights {data['weights']}); settings beyond the paper's defaults: "

@@ -142,7 +142,7 @@ class TinyPrior(Prior):
     def _setup(self, config, unet, category, sds, device, lora=None) -> None:
         self.config = config
         self.device = torch.device(device)
-        # channels_last: oneDNN's convolutions run 10-20% faster on it on a CPU (experiments/bench_prior.py)
+        # channels_last: oneDNN's convolutions run faster on it on a CPU (experiments/results/bench_embedded_unet.md)
         self.unet = unet.to(self.device, memory_format=torch.channels_last).eval()
         self.unet.requires_grad_(False)
         self.scheduler = build_scheduler(config)

@@ -368,23 +368,23 @@ class Renderer:
     # ------------------------------------------------------------------------------------------
     # Dr.Jit side
 
-    def _set_state(self, positions, background, render_mask: bool, image_vertices: bool = True,
-                   mask_vertices: bool = True) -> None:
-        """Put ``positions`` into the image scene (where ``image_vertices``) and, with ``render_mask``,
-        into the mask scene (where ``mask_vertices``), and the background into the image scene."""
+    def _set_state(self, positions, background, render_mask: bool, plain: torch.Tensor | None = None) -> None:
+        """Put ``positions`` into the image scene and, with ``render_mask``, into the mask scene, and the
+        background into the image scene. ``plain``: the same positions as a torch tensor, for a render
+        without gradients; a scene that already holds them keeps its vertices (no rebuild)."""
         mi = self._mi
-        if image_vertices:
+        held = {k: plain is not None and v is not None and v.shape == plain.shape and bool(torch.equal(v, plain))
+                for k, v in self._primal_vertices.items()}
+        if not held["image"]:
             self._params["mesh.vertex_positions"] = positions
+            self._primal_vertices["image"] = None if plain is None else plain.clone()
         if self.look == "unlit":
             self._params["bg.radiance.value"] = mi.Color3f(*background)
         self._params.update()
-        if render_mask and mask_vertices:  # else leave it: updating rebuilds its acceleration structure
+        if render_mask and not held["mask"]:  # else leave it: updating rebuilds its acceleration structure
             self._mask_params["mesh.vertex_positions"] = positions
             self._mask_params.update()
-        if image_vertices:
-            self._primal_vertices["image"] = None
-        if render_mask and mask_vertices:
-            self._primal_vertices["mask"] = None
+            self._primal_vertices["mask"] = None if plain is None else plain.clone()
 
     def _render_drjit(self, Vs):
         """Inside dr.wrap: ``Vs`` is an AD-attached (V, 3) mi.TensorXf; the rest is in ``_pending``."""
@@ -403,13 +403,8 @@ class Renderer:
 
     def _render_primal(self, Vs: torch.Tensor, view: int, seed: int, background, render_mask: bool):
         mi = self._mi
-        held = {k: v is not None and v.shape == Vs.shape and bool(torch.equal(v, Vs)) for k, v in self._primal_vertices.items()}
         positions = mi.Float(Vs.reshape(-1))
-        self._set_state(positions, background, render_mask, image_vertices=not held["image"],
-                        mask_vertices=not held["mask"])
-        self._primal_vertices["image"] = Vs.clone()
-        if render_mask:
-            self._primal_vertices["mask"] = Vs.clone()
+        self._set_state(positions, background, render_mask, plain=Vs)
         self._state = None
         rgb = mi.render(self._scene, sensor=view, spp=self.spp, seed=seed).torch()
         mask = None
