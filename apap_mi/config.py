@@ -189,6 +189,10 @@ class DeformConfig:
     torch_threads: int | None = None
     """Torch intra-op threads during the run; None -> torch's own setting (one per core). On 2 cores, two
     threads made a 2D edit with the embedded prior faster than one (``results/bench_deform.md``)."""
+    trace_prior: bool = True
+    """Let the prior run a faster form of its network during the SecondStage, whose weights do not change
+    (``Prior.fixed_weights``; the embedded prior: a frozen TorchScript graph of its UNet, the same numbers
+    in about two thirds of the time, ``results/bench_deform.md``). Off: the network's modules as they are."""
     deterministic: bool = False
     """Run Dr.Jit on one thread so the render gradients (float atomics) always sum in the same order:
     runs are then bitwise reproducible and --resume continues to exactly the uninterrupted result.

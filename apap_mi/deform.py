@@ -11,6 +11,7 @@ Mitsuba renderer (:class:`apap_mi.render.Renderer`) and L_SDS from an image prio
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import gc
@@ -460,8 +461,9 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress, on_iteration,
                smoother=build_smoother(problem, config))
     sds_term = _make_sds_term(renderer, prior, config, problem.mesh.V) if config.runs_second_stage else None
-    gate = optimise(run, state, sds_term,
-                    gate=None if skip_reason else make_gate(problem, config, renderer, prior))
+    with prior_session(prior, config, sds_term is not None):
+        gate = optimise(run, state, sds_term,
+                        gate=None if skip_reason else make_gate(problem, config, renderer, prior))
     safeguards = Safeguards(skip_reason=skip_reason, gate=gate)
     V = None
     if not safeguards.skipped_second_stage:  # else J is the L_h result: nothing for the trust region to scale back
@@ -634,6 +636,14 @@ def initial_state(problem: Problem, config: DeformConfig) -> _State:
     else:
         J_init = torch.as_tensor(arap_init(problem.mesh, problem.edit_used, system.G), dtype=torch.float64, device=device)
     return _State(J=J_init, stage=1 if config.optimises_first_stage else 2, iteration=0, optimizer=None)
+
+
+def prior_session(prior, config: DeformConfig, runs_sds: bool):
+    """The block the stages run in: the prior's :meth:`~apap_mi.prior.Prior.fixed_weights` where the
+    SecondStage calls it (``config.trace_prior``), else nothing."""
+    if runs_sds and config.trace_prior and prior is not None:
+        return prior.fixed_weights()
+    return contextlib.nullcontext()
 
 
 def optimise(run: _Run, state: _State, sds_term, gate=None) -> GateResult | None:

@@ -12,7 +12,7 @@ import torch
 from apap_mi.cli import main as cli
 from apap_mi.deform import DeformConfig, DeformError, deform
 from apap_mi.edit import Edit, EditError, write_edit_json
-from apap_mi.geometry import save_obj
+from apap_mi.geometry import load_mesh, save_obj
 from conftest import grid_mesh, sphere_mesh
 
 EXPECTED = ("deformed.obj", "deformed.mtl", "deformed_texture.png", "report.json", "summary.png", "optim.gif", "loss.png", "state.pt")
@@ -152,7 +152,8 @@ def test_dds_term_is_zero_at_the_source_and_scores_against_its_render():
 
 def test_cli_sds_variant_as_a_user_types_it(tmp_path):
     """`apap-mi deform ... --sds-variant dds` runs the SecondStage with the delta denoising score and says so
-    in report.json; an unknown variant is refused with the choices."""
+    in report.json; with --no-trace-prior (the prior's modules, not its traced graph) the mesh is the same
+    to the last digit; an unknown variant is refused with the choices."""
     import subprocess
     import sys
 
@@ -162,12 +163,50 @@ def test_cli_sds_variant_as_a_user_types_it(tmp_path):
     base = [sys.executable, "-m", "apap_mi.cli", "deform", str(tmp_path / "mesh.obj"), "--edit", str(tmp_path / "edit.json"),
             "--object", "table", "--iters-first", "5", "--iters-second", "3", "--lora-steps", "0", "--min-prior-gap", "0",
             "--resolution", "32", "--spp", "1", "--frame-every", "0", "--picture-resolution", "32"]
-    r = subprocess.run(base + ["--sds-variant", "dds", "--out", str(tmp_path / "dds")], capture_output=True, text=True)
+    r = subprocess.run(base + ["--sds-variant", "dds", "--deterministic", "--out", str(tmp_path / "dds")],
+                       capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     report = json.loads((tmp_path / "dds" / "report.json").read_text())
     assert report["config"]["sds_variant"] == "dds" and report["iterations"] == {"first": 5, "second": 3}
+    assert report["config"]["trace_prior"] is True
+    # --no-trace-prior: the prior's modules instead of its traced graph, and the same mesh to the last digit
+    r = subprocess.run(base + ["--sds-variant", "dds", "--deterministic", "--no-trace-prior", "--out",
+                               str(tmp_path / "eager")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "eager" / "report.json").read_text())["config"]["trace_prior"] is False
+    traced, eager = (load_mesh(tmp_path / name / "deformed.obj", normalise=False).V for name in ("dds", "eager"))
+    assert np.array_equal(traced, eager)
     r = subprocess.run(base + ["--sds-variant", "ism", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert r.returncode != 0 and "sds" in r.stderr and "dds" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_second_stage_alone_runs_in_the_priors_fixed_weights_block(inputs):
+    """deform enters the prior's fixed_weights() once, around the stages, where a SecondStage runs and
+    trace_prior is on; the LoRA is trained before it (training inside it is refused), and with
+    trace_prior off, or with the FirstStage alone, it is not entered. The traced run ends where the
+    eager one does, bitwise (deterministic renders)."""
+    m, e, _ = inputs
+    cfg = DeformConfig(iters_first=4, iters_second=4, lora_steps=2, resolution=32, spp=1, frame_every=0,
+                       picture_resolution=32, deterministic=True, min_prior_gap=0.0)
+    entered = []
+
+    def run(config):
+        prior = _tiny_prior()
+        real = prior.fixed_weights
+
+        def counting():
+            entered.append(config)
+            return real()
+
+        prior.fixed_weights = counting
+        return deform(m, e, config, prior=prior, progress=False)
+
+    traced = run(cfg)
+    assert entered == [cfg]
+    eager = run(dataclasses.replace(cfg, trace_prior=False))
+    run(dataclasses.replace(cfg, stages="first"))
+    assert len(entered) == 1
+    assert torch.equal(traced.J, eager.J) and max(abs(v) for v in traced.history["L_sds"]) > 0
 
 
 def test_dds_needs_a_prior_that_takes_a_reference():

@@ -538,6 +538,7 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
                                                     "arap"], (".md", ".csv", ".json")),
     ("fig3d_compare", "fig3d_compare", [], (".md", ".json")),
     ("bench_deform", "bench_deform", [], (".md", ".json")),
+    ("bench_deform", "bench_deform_trace", ["--name", "bench_deform_trace"], (".md", ".json")),
     ("bench_embedded_unet", "bench_embedded_unet", [], (".md", ".json")),
     ("complex_deform", "complex_deform", [], (".md", ".json")),
 ]

@@ -220,6 +220,64 @@ def test_channels_last_weights_predict_what_the_contiguous_network_does():
     assert (eps_c - other).abs().max() > 1e-3 and (eps_c - eps_u).abs().max() > 1e-3
 
 
+def _prior_with_adapter(seed: int = 2) -> TinyPrior:
+    """A tiny prior with a LoRA whose B is not zero, so that the adapter changes its predictions."""
+    prior = TinyPrior.from_config(tiny_config(), seed=seed, category="mug")
+    prior.finetune(torch.rand(2, 3, 16, 16), torch.ones(2, 1, 16, 16), steps=1,
+                   generator=torch.Generator().manual_seed(0), progress=False)
+    with torch.no_grad():
+        for name, p in prior.unet.named_parameters():
+            if "lora_B" in name:
+                p.normal_(0.0, 0.05, generator=torch.Generator().manual_seed(1))
+    return prior
+
+
+def test_fixed_weights_predict_what_the_module_does_through_a_graph_made_once_per_shape():
+    """Inside fixed_weights() the noise predictions run a frozen graph of the UNet with its LoRA: the same
+    numbers as the module for inputs other than those it was traced with (another x, t and class: nothing
+    of the first call is baked in), and the same SDS and DDS losses and gradients. That the graph is what
+    runs: with the module's forward broken after the first call, predictions of that shape still come;
+    after the block they fail (the negative control). Training inside the block is refused."""
+    prior = _prior_with_adapter()
+    g = torch.Generator().manual_seed(0)
+    x1, x2 = torch.randn(3, 3, 8, 8, generator=g), torch.randn(3, 3, 8, 8, generator=g)
+    t1, t2 = torch.tensor([10, 400, 900]), torch.tensor([700, 5, 333])
+    mug, table = prior.class_index("mug"), prior.class_index("table")
+    want = [prior.predict_noise(x1, t1, mug), prior.predict_noise(x2, t2, table)]
+    images, reference = torch.rand(1, 3, 16, 16, generator=g), torch.rand(1, 3, 16, 16, generator=g)
+
+    def losses() -> list[tuple[torch.Tensor, torch.Tensor]]:
+        out = []
+        for kwargs in ({}, {"reference": reference}):
+            x = images.clone().requires_grad_(True)
+            loss = prior.sds_loss(x, generator=torch.Generator().manual_seed(3), **kwargs)
+            loss.backward()
+            out.append((loss.detach(), x.grad))
+        return out
+
+    def broken(*args, **kwargs):
+        raise AssertionError("the module ran")
+
+    eager = losses()
+    with prior.fixed_weights():
+        traced = losses()
+        got = [prior.predict_noise(x1, t1, mug)]
+        prior.unet.forward = broken
+        got.append(prior.predict_noise(x2, t2, table))
+        with pytest.raises(RuntimeError, match="inside fixed_weights"):
+            prior.finetune(torch.rand(1, 3, 16, 16), torch.ones(1, 1, 16, 16), steps=1, progress=False)
+    with pytest.raises(AssertionError, match="the module ran"):
+        prior.predict_noise(x1, t1, mug)
+    for (got_c, got_u), (want_c, want_u) in zip(got, want):
+        torch.testing.assert_close(got_c, want_c, rtol=0, atol=1e-6)
+        torch.testing.assert_close(got_u, want_u, rtol=0, atol=1e-6)
+    assert (want[0][0] - want[1][0]).abs().max() > 1e-3  # the inputs differ enough to tell a baked-in one
+    for (loss, grad), (want_loss, want_grad) in zip(traced, eager):
+        torch.testing.assert_close(loss, want_loss, rtol=0, atol=1e-7)
+        torch.testing.assert_close(grad, want_grad, rtol=0, atol=1e-7)
+    assert (eager[0][1] - eager[1][1]).abs().max() > 1e-6  # SDS and DDS differ: two checks, not one
+
+
 def test_sds_rejects_wrong_shape():
     prior = TinyPrior.from_config(tiny_config())
     with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):

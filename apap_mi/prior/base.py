@@ -7,6 +7,7 @@ prior's device. A prior resizes them to the resolution it works at.
 from __future__ import annotations
 
 import abc
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,6 +130,13 @@ class Prior(abc.ABC):
         from the same views over the same backgrounds) turns it into the delta denoising score
         (:func:`dds_gradient`): the same (t, eps) noises the reference too, and the gradient is the difference
         of the two noise predictions. ``deform`` refuses 'dds' for a prior whose ``supports_reference`` is False."""
+
+    def fixed_weights(self) -> contextlib.AbstractContextManager:
+        """A block within which the prior's weights and adapters stay as they are (the SecondStage, which
+        calls :meth:`sds_loss` hundreds of times with the same network). A prior may then prepare a faster
+        form of its network that computes the same numbers; the base class does nothing. Training or
+        loading an adapter inside the block is refused by the priors that prepare one."""
+        return contextlib.nullcontext()
 
     def denoising_error(self, images: torch.Tensor, timesteps: int = 24,
                         generator: torch.Generator | None = None) -> torch.Tensor:

@@ -13,8 +13,10 @@ shared helpers of :mod:`apap_mi.prior.base`; only the model and the image space 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
+import warnings
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -75,6 +77,33 @@ def build_unet(config: TinyPriorConfig, seed: int = 0) -> UNet2DModel:
 
 def build_scheduler(config: TinyPriorConfig) -> DDPMScheduler:
     return DDPMScheduler(num_train_timesteps=config.num_train_timesteps, beta_schedule=config.beta_schedule)
+
+
+def frozen_trace(unet: UNet2DModel, x_t: torch.Tensor, t: torch.Tensor, labels: torch.Tensor):
+    """``unet(x_t, t, class_labels=labels).sample`` as a frozen TorchScript graph for inputs of these
+    shapes: the weights (and any LoRA) become constants of the graph (sharing their storage), and the
+    per-module Python of diffusers and peft is gone. It computes the same numbers as the module (``tests/test_prior_tiny.py``) in about two
+    thirds of the time on a CPU (``experiments/results/bench_deform.md``). None where this torch cannot
+    trace or freeze it (the caller then keeps the module)."""
+
+    class _Call(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, x, tt, y):
+            return self.net(x, tt, class_labels=y).sample
+
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            # torch 2.13 marks torch.jit deprecated; the tracer warns about diffusers' shape asserts,
+            # which hold for the fixed shapes a trace is made for
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            graph = torch.jit.trace(_Call(unet).eval(), (x_t, t, labels), check_trace=False)
+            return torch.jit.freeze(graph)
+    except (AttributeError, RuntimeError):
+        return None
 
 
 def to_model_space(images: torch.Tensor, size: int) -> torch.Tensor:
@@ -152,6 +181,7 @@ class TinyPrior(Prior):
         self.image_size = config.image_size
         self.category: str | None = None
         self.set_category(category)
+        self._traces: dict | None = None  # input shape -> frozen graph, inside fixed_weights() only
 
     # -- classes -------------------------------------------------------------------------------------
     def class_index(self, category: str | None) -> int:
@@ -184,12 +214,44 @@ class TinyPrior(Prior):
         B = x_t.shape[0]
         t = torch.as_tensor(t, device=self.device, dtype=torch.long).expand(B)
         labels = torch.tensor([label] * B + [self.config.null_class] * B, device=self.device)
-        eps = self._unet(torch.cat([x_t, x_t]), torch.cat([t, t]), labels)
+        eps = self._unet(torch.cat([x_t, x_t]), torch.cat([t, t]), labels, traced=True)
         return eps[:B], eps[B:]
 
-    def _unet(self, x_t: torch.Tensor, t: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-        """The UNet's noise prediction, with x_t in the weights' memory format (channels_last)."""
-        return self.unet(x_t.contiguous(memory_format=torch.channels_last), t, class_labels=labels).sample
+    def _unet(self, x_t: torch.Tensor, t: torch.Tensor, labels: torch.Tensor, traced: bool = False) -> torch.Tensor:
+        """The UNet's noise prediction, with x_t in the weights' memory format (channels_last). With
+        ``traced``, inside :meth:`fixed_weights` and unless x_t asks for gradients, a frozen graph of the
+        network for this input shape (:func:`frozen_trace`, made at the shape's first call) computes it."""
+        x_t = x_t.contiguous(memory_format=torch.channels_last)
+        if traced and self._traces is not None and not (torch.is_grad_enabled() and x_t.requires_grad):
+            key = (tuple(x_t.shape), x_t.dtype, x_t.device)
+            if key not in self._traces:
+                self._traces[key] = frozen_trace(self.unet, x_t, t, labels)
+            graph = self._traces[key]
+            if graph is not None:
+                return graph(x_t, t, labels)
+        return self.unet(x_t, t, class_labels=labels).sample
+
+    @contextlib.contextmanager
+    def fixed_weights(self):
+        """Within the block, SDS's noise predictions (:meth:`predict_noise` of inputs that ask for no gradient) run a frozen
+        TorchScript graph of the UNet with its adapter (:func:`frozen_trace`), one per input shape, made at
+        that shape's first call (about a second): the same numbers, in about two thirds of the time. A graph
+        is made for the weights of that moment (freezing may fold some into constants), so :meth:`finetune`
+        and :meth:`load_adapter` are refused inside the block; the graphs are dropped when it ends. The gate's denoising error (adapters off) and
+        sampling keep the module."""
+        if self._traces is not None:  # nested: the outer block owns the graphs
+            yield self
+            return
+        self._traces = {}
+        try:
+            yield self
+        finally:
+            self._traces = None
+
+    def _check_weights_may_change(self, what: str) -> None:
+        if self._traces is not None:
+            raise RuntimeError(f"TinyPrior.{what}() inside fixed_weights(): its frozen graphs hold the weights as "
+                               "they were; call it before or after the block")
 
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
                  progress: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
@@ -293,6 +355,7 @@ class TinyPrior(Prior):
         label is the current category, playing the part of SD's "a photo of sks {object}".
         Returns the loss per step.
         """
+        self._check_weights_may_change("finetune")
         if not lora_lib.has_lora(self.unet):
             lora_lib.inject_lora(self.unet, rank=self.lora.rank, target_modules=self.lora.target_modules,
                                  alpha=self.lora.alpha, generator=generator)
@@ -318,6 +381,7 @@ class TinyPrior(Prior):
     def load_adapter(self, directory: str | Path, object_name: str | None = None) -> None:
         """Load a LoRA saved by :meth:`save_adapter`; selects the category it was trained for (the one
         ``object_name`` names, when given)."""
+        self._check_weights_may_change("load_adapter")
         meta = lora_lib.load_lora(self.unet, directory)
         for p in self.unet.parameters():
             p.requires_grad_(False)
