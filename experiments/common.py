@@ -164,6 +164,10 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # ... with one (t, eps) draw per gradient instead of two: DDS has far less variance than SDS, and one draw
     # halves the denoiser's batch (the 2D time bar).
     Method("ours_dds_1draw", "Ours (DDS, 1 draw)", overrides=(("sds_variant", "dds"), ("sds_draws", 1)) + _RUN_SECOND),
+    # ... with twice the uniform-Adam step: the source being DDS's fixed point, a larger step may move the parts
+    # the prior corrects (a leg's length) further without the drift a larger SDS step brought.
+    Method("ours_dds_lr2_2e-3", "Ours (DDS, lr2 2e-3)",
+           overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("lr_second", 2e-3)) + _RUN_SECOND),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
            + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",
