@@ -191,8 +191,9 @@ class DeformConfig:
     threads made a 2D edit with the embedded prior faster than one (``results/bench_deform.md``)."""
     trace_prior: bool = True
     """Let the prior run a faster form of its network during the SecondStage, whose weights do not change
-    (``Prior.fixed_weights``; the embedded prior: a frozen TorchScript graph of its UNet, the same numbers
-    in about two thirds of the time, ``results/bench_deform.md``). Off: the network's modules as they are."""
+    (``Prior.fixed_weights``; the embedded prior: a frozen TorchScript graph of its UNet, the same numbers;
+    a default 2D edit took 0.89 of the time side by side, ``results/bench_deform_trace.md``). Off: the
+    network's modules as they are."""
     deterministic: bool = False
     """Run Dr.Jit on one thread so the render gradients (float atomics) always sum in the same order:
     runs are then bitwise reproducible and --resume continues to exactly the uninterrupted result.

@@ -82,9 +82,10 @@ def build_scheduler(config: TinyPriorConfig) -> DDPMScheduler:
 def frozen_trace(unet: UNet2DModel, x_t: torch.Tensor, t: torch.Tensor, labels: torch.Tensor):
     """``unet(x_t, t, class_labels=labels).sample`` as a frozen TorchScript graph for inputs of these
     shapes: the weights (and any LoRA) become constants of the graph (sharing their storage), and the
-    per-module Python of diffusers and peft is gone. It computes the same numbers as the module (``tests/test_prior_tiny.py``) in about two
-    thirds of the time on a CPU (``experiments/results/bench_deform.md``). None where this torch cannot
-    trace or freeze it (the caller then keeps the module)."""
+    per-module Python of diffusers and peft is gone. It computes the same numbers as the module
+    (``tests/test_prior_tiny.py``); in a 2D SecondStage the denoiser took 0.75 to 0.86 of its time
+    (``experiments/results/bench_deform_trace.md``). None where this torch cannot trace or freeze it
+    (the caller then keeps the module)."""
 
     class _Call(torch.nn.Module):
         def __init__(self, net):
@@ -233,12 +234,12 @@ class TinyPrior(Prior):
 
     @contextlib.contextmanager
     def fixed_weights(self):
-        """Within the block, SDS's noise predictions (:meth:`predict_noise` of inputs that ask for no gradient) run a frozen
-        TorchScript graph of the UNet with its adapter (:func:`frozen_trace`), one per input shape, made at
-        that shape's first call (about a second): the same numbers, in about two thirds of the time. A graph
-        is made for the weights of that moment (freezing may fold some into constants), so :meth:`finetune`
-        and :meth:`load_adapter` are refused inside the block; the graphs are dropped when it ends. The gate's denoising error (adapters off) and
-        sampling keep the module."""
+        """Within the block, SDS's noise predictions (:meth:`predict_noise` of inputs that ask for no
+        gradient) run a frozen TorchScript graph of the UNet with its adapter (:func:`frozen_trace`), one
+        per input shape, made at that shape's first call (about a second): the same numbers, faster. A
+        graph is made for the weights of that moment (freezing may fold some into constants), so
+        :meth:`finetune` and :meth:`load_adapter` are refused inside the block; the graphs are dropped
+        when it ends. The gate's denoising error (adapters off) and sampling keep the module."""
         if self._traces is not None:  # nested: the outer block owns the graphs
             yield self
             return
@@ -250,8 +251,8 @@ class TinyPrior(Prior):
 
     def _check_weights_may_change(self, what: str) -> None:
         if self._traces is not None:
-            raise RuntimeError(f"TinyPrior.{what}() inside fixed_weights(): its frozen graphs hold the weights as "
-                               "they were; call it before or after the block")
+            raise RuntimeError(f"TinyPrior.{what}() inside fixed_weights(): its frozen graphs were made for the "
+                               "weights as they are; call it before or after the block")
 
     def sds_loss(self, images: torch.Tensor, generator: torch.Generator | None = None,
                  progress: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
