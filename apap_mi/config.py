@@ -83,6 +83,10 @@ class DeformConfig:
     ``sds_t_max`` at the SecondStage's first iteration to this value at its last (DreamTime, Huang et
     al. 2023: the prior settles coarse structure first and detail last); 0 -> no schedule (the
     paper's uniform t); None -> from the preset."""
+    sds_guidance_scale: float | None = None
+    """s of the classifier-free guidance in the SDS step, in the official form eps_c + s (eps_c - eps_u);
+    None -> the prior's own (100 for Stable Diffusion, the paper's; 3 for the embedded prior,
+    ``TinySDSConfig``). 0: the class- or text-conditional prediction alone."""
     sds_draws: int | None = None
     """(t, eps) draws averaged per SDS gradient; None -> from the preset (1, the paper's, unless the
     prior's preset says otherwise). K draws have 1/K of one draw's variance; the embedded prior
@@ -221,7 +225,7 @@ class DeformConfig:
             value = getattr(self, name)
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise ConfigError(f"{flag_name(name)} must be a positive number, got {value}")
-        for name in ("w_h", "w_sds", "region_radius", "smooth_length", "min_prior_gap"):
+        for name in ("w_h", "w_sds", "region_radius", "smooth_length", "min_prior_gap", "sds_guidance_scale"):
             value = getattr(self, name)
             if value is not None and not (value >= 0 and math.isfinite(value)):
                 raise ConfigError(f"{flag_name(name)} must be a finite number >= 0, got {value}")

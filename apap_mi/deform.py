@@ -513,8 +513,8 @@ def configured_prior(config: DeformConfig, prior=None):
     """The prior of the SecondStage (None without one): ``prior`` or the config's, with its SDS and
     LoRA settings.
 
-    A ``sds_t_max`` or a LoRA background other than the prior's acts on a shallow copy, so the caller's
-    prior keeps its settings (the copy shares the weights).
+    A ``sds_t_max``, guidance scale, draw count or LoRA background other than the prior's acts on a
+    shallow copy, so the caller's prior keeps its settings (the copy shares the weights).
     """
     if not config.runs_second_stage:
         return prior
@@ -525,6 +525,9 @@ def configured_prior(config: DeformConfig, prior=None):
     if config.sds_t_max is not None or config.sds_t_max_end:
         prior = copy.copy(prior)
         prior.sds = sds_timesteps(prior.sds, config.sds_t_max, config.sds_t_max_end)
+    if config.sds_guidance_scale is not None and config.sds_guidance_scale != prior.sds.guidance_scale:
+        prior = copy.copy(prior)
+        prior.sds = dataclasses.replace(prior.sds, guidance_scale=config.sds_guidance_scale)
     if config.sds_draws is not None and config.sds_draws != prior.sds.draws:
         if config.sds_draws > 1 and not prior.batched_draws:
             raise DeformError(f"prior {prior.name!r} draws one (t, eps) per SDS gradient; --sds-draws "

@@ -146,6 +146,8 @@ CASES = [
      r"invalid choice: 'sgd'"),
     ("negative gate", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--min-prior-gap", "-0.1"], {},
      r"--min-prior-gap must be a finite number >= 0"),
+    ("negative guidance", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--sds-guidance-scale", "-1"], {},
+     r"--sds-guidance-scale must be a finite number >= 0"),
     ("not an int", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--iters-first", "many"], {}, r"invalid int"),
     ("unknown prior", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{out}", "--prior", "dalle"], {}, r"invalid choice"),
     ("--out is a file", ["deform", "{mesh}", "--edit", "{edit}", "--out", "{a_file}"], {}, r"is a file"),

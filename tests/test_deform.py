@@ -209,6 +209,31 @@ def test_the_second_stage_alone_runs_in_the_priors_fixed_weights_block(inputs):
     assert torch.equal(traced.J, eager.J) and max(abs(v) for v in traced.history["L_sds"]) > 0
 
 
+def test_guidance_scale_reaches_the_sds_step_on_a_copy_of_the_prior():
+    """--sds-guidance-scale sets s of the SDS step's CFG on a copy of the prior (the caller's keeps its own):
+    the copy's SDS settings are those the run has without the flag with s replaced, and its SDS gradient
+    differs from theirs (the negative control)."""
+    from apap_mi.deform import configured_prior
+
+    m = grid_mesh(4)
+    e = Edit([20], m.V[[20]] + [0.0, 0.05, 0.0], [0], m.V[[0]])
+    prior = _tiny_prior()
+    own = prior.sds.guidance_scale
+    cfg = DeformConfig(resolution=16)
+    used = configured_prior(dataclasses.replace(cfg, sds_guidance_scale=own + 7.0).resolved(m, e), prior)
+    plain = configured_prior(cfg.resolved(m, e), prior)
+    assert used is not prior and prior.sds.guidance_scale == own and plain.sds.guidance_scale == own
+    assert used.sds == dataclasses.replace(plain.sds, guidance_scale=own + 7.0)
+    image = torch.rand(1, 3, 16, 16, generator=torch.Generator().manual_seed(0))
+
+    def grad(p):
+        x = image.clone().requires_grad_(True)
+        p.sds_loss(x, generator=torch.Generator().manual_seed(1)).backward()
+        return x.grad
+
+    assert (grad(used) - grad(plain)).abs().max() > 1e-6
+
+
 def test_dds_needs_a_prior_that_takes_a_reference():
     from apap_mi.prior.base import NoPrior
 
