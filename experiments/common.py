@@ -168,10 +168,12 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # the prior corrects (a leg's length) further without the drift a larger SDS step brought.
     Method("ours_dds_lr2_2e-3", "Ours (DDS, lr2 2e-3)",
            overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("lr_second", 2e-3)) + _RUN_SECOND),
-    # ... with a stronger classifier-free guidance (s 10 against the prior's 3): the class-specific part of the
-    # difference from the source weighs more (uniform Adam keeps the step's size).
+    # ... with a stronger (s 10) or weaker (s 1) classifier-free guidance than the prior's s = 3: how much the
+    # class-specific part of the difference from the source weighs (uniform Adam keeps the step's size).
     Method("ours_dds_cfg_10", "Ours (DDS, guidance 10)",
            overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("sds_guidance_scale", 10.0)) + _RUN_SECOND),
+    Method("ours_dds_cfg_1", "Ours (DDS, guidance 1)",
+           overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("sds_guidance_scale", 1.0)) + _RUN_SECOND),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
            + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",

@@ -543,6 +543,10 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
                                                   "--name", "validation_dds_lr", "--n-reference", "60", "--methods",
                                                   "ours_dds_lr2_2e-3", "ours_dds_1draw", "lh_only"],
      (".md", ".csv", ".json")),
+    ("synth_plausibility", "validation_dds_cfg", ["--split", "validation", "--edits-2d", "8", "--edits-3d", "0",
+                                                   "--name", "validation_dds_cfg", "--n-reference", "60", "--methods",
+                                                   "ours_dds_cfg_10", "ours_dds_cfg_1", "ours_dds_1draw", "lh_only"],
+     (".md", ".csv", ".json")),
     ("bench_embedded_unet", "bench_embedded_unet", [], (".md", ".json")),
     ("complex_deform", "complex_deform", [], (".md", ".json")),
 ]
