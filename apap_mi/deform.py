@@ -461,7 +461,7 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress, on_iteration,
                smoother=build_smoother(problem, config))
     sds_term = _make_sds_term(renderer, prior, config, problem.mesh.V) if config.runs_second_stage else None
-    with prior_session(prior, config, sds_term is not None):
+    with prior_session(prior, config):
         gate = optimise(run, state, sds_term,
                         gate=None if skip_reason else make_gate(problem, config, renderer, prior))
     safeguards = Safeguards(skip_reason=skip_reason, gate=gate)
@@ -522,18 +522,19 @@ def configured_prior(config: DeformConfig, prior=None):
         from apap_mi.prior.factory import load_prior
 
         prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
+    sds = prior.sds
     if config.sds_t_max is not None or config.sds_t_max_end:
-        prior = copy.copy(prior)
-        prior.sds = sds_timesteps(prior.sds, config.sds_t_max, config.sds_t_max_end)
-    if config.sds_guidance_scale is not None and config.sds_guidance_scale != prior.sds.guidance_scale:
-        prior = copy.copy(prior)
-        prior.sds = dataclasses.replace(prior.sds, guidance_scale=config.sds_guidance_scale)
-    if config.sds_draws is not None and config.sds_draws != prior.sds.draws:
+        sds = sds_timesteps(sds, config.sds_t_max, config.sds_t_max_end)
+    if config.sds_guidance_scale is not None:
+        sds = dataclasses.replace(sds, guidance_scale=config.sds_guidance_scale)
+    if config.sds_draws is not None and config.sds_draws != sds.draws:
         if config.sds_draws > 1 and not prior.batched_draws:
             raise DeformError(f"prior {prior.name!r} draws one (t, eps) per SDS gradient; --sds-draws "
                               f"{config.sds_draws} needs the embedded prior (--prior tiny)")
+        sds = dataclasses.replace(sds, draws=config.sds_draws)
+    if sds != prior.sds:
         prior = copy.copy(prior)
-        prior.sds = dataclasses.replace(prior.sds, draws=config.sds_draws)
+        prior.sds = sds
     if config.sds_variant == "dds" and not prior.supports_reference:
         raise DeformError(f"prior {prior.name!r} cannot score a render against a reference, which --sds-variant dds "
                           "needs; use --sds-variant sds or --prior tiny (or sd)")
@@ -641,10 +642,10 @@ def initial_state(problem: Problem, config: DeformConfig) -> _State:
     return _State(J=J_init, stage=1 if config.optimises_first_stage else 2, iteration=0, optimizer=None)
 
 
-def prior_session(prior, config: DeformConfig, runs_sds: bool):
-    """The block the stages run in: the prior's :meth:`~apap_mi.prior.Prior.fixed_weights` where the
-    SecondStage calls it (``config.trace_prior``), else nothing."""
-    if runs_sds and config.trace_prior and prior is not None:
+def prior_session(prior, config: DeformConfig):
+    """The block the stages run in: the prior's :meth:`~apap_mi.prior.Prior.fixed_weights` where a
+    SecondStage runs (``config.runs_second_stage``) and ``config.trace_prior``, else nothing."""
+    if config.runs_second_stage and config.trace_prior and prior is not None:
         return prior.fixed_weights()
     return contextlib.nullcontext()
 
