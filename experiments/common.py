@@ -174,6 +174,10 @@ METHODS: dict[str, Method] = {m.key: m for m in (
            overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("sds_guidance_scale", 10.0)) + _RUN_SECOND),
     Method("ours_dds_cfg_1", "Ours (DDS, guidance 1)",
            overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("sds_guidance_scale", 1.0)) + _RUN_SECOND),
+    # ... the 2D default without its gate: every edit runs the SecondStage, so the gate's threshold can be set
+    # afresh for other weights from what the SecondStage did (gate_signals.py gives the gaps).
+    Method("ours_dds_1draw_nogate", "Ours (DDS, 1 draw, no gate)",
+           overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("min_prior_gap", 0.0)) + _RUN_SECOND),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
            + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",
