@@ -94,6 +94,9 @@ _SDS = (("sds_variant", "sds"),) + _TWO_DRAWS
 """The paper's SDS in the SecondStage, where the 2D preset now uses DDS (with two draws, as then): for the methods
 whose runs measured SDS."""
 
+_DDS_ONE_DRAW = (("sds_variant", "dds"), ("sds_draws", 1))
+"""The 2D preset's SecondStage step (DDS, one draw), pinned: for the methods that vary one setting beside it."""
+
 _V1 = (("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0)) + _RUN_SECOND + _SDS
 """The embedded preset's SecondStage before uniform Adam, the gate and, in 3D, the skip (v1)."""
 
@@ -163,21 +166,21 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours_dds", "Ours (DDS)", overrides=(("sds_variant", "dds"),) + _TWO_DRAWS + _RUN_SECOND),
     # ... with one (t, eps) draw per gradient instead of two: DDS has far less variance than SDS, and one draw
     # halves the denoiser's batch (the 2D time bar).
-    Method("ours_dds_1draw", "Ours (DDS, 1 draw)", overrides=(("sds_variant", "dds"), ("sds_draws", 1)) + _RUN_SECOND),
+    Method("ours_dds_1draw", "Ours (DDS, 1 draw)", overrides=_DDS_ONE_DRAW + _RUN_SECOND),
     # ... with twice the uniform-Adam step: the source being DDS's fixed point, a larger step may move the parts
     # the prior corrects (a leg's length) further without the drift a larger SDS step brought.
     Method("ours_dds_lr2_2e-3", "Ours (DDS, lr2 2e-3)",
-           overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("lr_second", 2e-3)) + _RUN_SECOND),
+           overrides=_DDS_ONE_DRAW + (("lr_second", 2e-3),) + _RUN_SECOND),
     # ... with a stronger (s 10) or weaker (s 1) classifier-free guidance than the prior's s = 3: how much the
     # class-specific part of the difference from the source weighs (uniform Adam keeps the step's size).
     Method("ours_dds_cfg_10", "Ours (DDS, guidance 10)",
-           overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("sds_guidance_scale", 10.0)) + _RUN_SECOND),
+           overrides=_DDS_ONE_DRAW + (("sds_guidance_scale", 10.0),) + _RUN_SECOND),
     Method("ours_dds_cfg_1", "Ours (DDS, guidance 1)",
-           overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("sds_guidance_scale", 1.0)) + _RUN_SECOND),
+           overrides=_DDS_ONE_DRAW + (("sds_guidance_scale", 1.0),) + _RUN_SECOND),
     # ... the 2D default without its gate: every edit runs the SecondStage, so the gate's threshold can be set
     # afresh for other weights from what the SecondStage did (gate_signals.py gives the gaps).
     Method("ours_dds_1draw_nogate", "Ours (DDS, 1 draw, no gate)",
-           overrides=(("sds_variant", "dds"), ("sds_draws", 1), ("min_prior_gap", 0.0)) + _RUN_SECOND),
+           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0),) + _RUN_SECOND),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
            + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",
