@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from apap_mi.errors import ConfigError
 from apap_mi.options import INITS, LOOKS, OPTIMIZERS, PRIORS, SDS_VARIANTS, STAGES
 from apap_mi.presets import FIELDS as PRESET_FIELDS
-from apap_mi.presets import LORA_BACKGROUNDS, PRESET_NAMES, RIGS, default_preset, names_for, preset
+from apap_mi.presets import LORA_BACKGROUNDS, LORA_SCOPES, PRESET_NAMES, RIGS, default_preset, names_for, preset
 
 if TYPE_CHECKING:  # only for annotations: `apap-mi CMD --help` builds its flags from this module, without numpy
     from apap_mi.edit import Edit
@@ -19,7 +19,8 @@ if TYPE_CHECKING:  # only for annotations: `apap-mi CMD --help` builds its flags
 
 
 CHOICES = {"prior": PRIORS, "preset": PRESET_NAMES, "init": INITS, "stages": STAGES, "look": LOOKS,
-           "dim": ("auto", "2d", "3d"), "rig": RIGS, "lora_background": LORA_BACKGROUNDS, "optimizer_second": OPTIMIZERS,
+           "dim": ("auto", "2d", "3d"), "rig": RIGS, "lora_background": LORA_BACKGROUNDS, "lora_scope": LORA_SCOPES,
+           "optimizer_second": OPTIMIZERS,
            "sds_variant": SDS_VARIANTS}
 """The fields that take one of a fixed set of names (checked by ``validate``, offered by the CLI); a field
 whose default is None may also be None (filled by ``resolved``)."""
@@ -158,6 +159,10 @@ class DeformConfig:
     lora_background: str | None = None
     """Background of the LoRA training renders: 'random' (a random colour per image and step) or
     'white' (the released code's pre-rendered images); None -> from the preset."""
+    lora_scope: str | None = None
+    """Layers of the prior the LoRA adapts: 'attention' (the attention projections, the paper's) or
+    'attention+resnets' (also both convolutions of every ResNet block: in the embedded prior, whose only
+    attention works at 6 x 6 pixels, the layers that see thin parts); None -> from the preset."""
     lora_dir: str | None = None
     """Load this LoRA adapter folder instead of training one: the official APAP layout
     (pytorch_lora_weights.bin + metadata.json) or ours (what a run writes to OUT/lora). Its

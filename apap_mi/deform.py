@@ -543,9 +543,14 @@ def configured_prior(config: DeformConfig, prior=None):
                           f"(--min-prior-gap {config.min_prior_gap}) needs; use --min-prior-gap 0 or the embedded "
                           "prior (--prior tiny)")
     lora = getattr(prior, "lora", None)  # the training settings of a prior with instance adaptation
-    if config.adapts and lora is not None and lora.background != config.lora_background:
-        prior = copy.copy(prior)
-        prior.lora = dataclasses.replace(lora, background=config.lora_background)
+    if config.adapts and lora is not None:
+        from apap_mi.prior.lora import SCOPE_TARGETS
+
+        wanted = dataclasses.replace(lora, background=config.lora_background,
+                                     target_modules=SCOPE_TARGETS[config.lora_scope])
+        if wanted != lora:
+            prior = copy.copy(prior)
+            prior.lora = wanted
     return prior
 
 
@@ -806,6 +811,8 @@ def _instance_adaptation(prior, renderer, mesh: Mesh, config: DeformConfig, out:
            "rig": config.rig, "spp": config.spp, "background": config.lora_background}
     if config.look != "unlit":  # the renders it trains on (keys of unlit runs stay as before)
         key["look"] = config.look
+    if config.lora_scope != "attention":  # the layers it adapts (keys of attention-only adapters stay as before)
+        key["scope"] = config.lora_scope
     if cache is not None and (cache / "apap_mi_cache.json").is_file():
         if json.loads((cache / "apap_mi_cache.json").read_text()) == key:
             prior.load_adapter(cache)

@@ -28,6 +28,10 @@ RIGS = ("2d", "3d")
 """Camera rigs (``apap_mi.render.cameras.RIGS``): one front camera at distance 1, or four at 1.5."""
 LORA_BACKGROUNDS = ("random", "white")
 """Backgrounds of the LoRA training images: a random colour per image and step, or white."""
+LORA_SCOPES = ("attention", "attention+resnets")
+"""Which layers of the prior's UNet the instance LoRA adapts: the attention projections (the paper's and
+the released script's), or those and the two convolutions of every ResNet block
+(``apap_mi.prior.lora.SCOPE_TARGETS``)."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,8 @@ class Preset:
     """Adam learning rate of the SecondStage; None -> ``lr``."""
     sds_t_max: float | None = None
     """Upper end of the SDS timestep range; None -> the prior's own."""
+    lora_scope: str = "attention"
+    """Layers the instance LoRA adapts (one of :data:`LORA_SCOPES`; the paper: 'attention')."""
     sds_t_max_end: float = 0.0
     """Upper end of the SDS timestep range at the SecondStage's end, falling linearly from ``sds_t_max``
     (the paper: 0, no schedule: uniform t)."""

@@ -209,6 +209,32 @@ def test_the_second_stage_alone_runs_in_the_priors_fixed_weights_block(inputs):
     assert torch.equal(traced.J, eager.J) and max(abs(v) for v in traced.history["L_sds"]) > 0
 
 
+def test_lora_scope_sets_the_adapted_layers_on_a_copy_of_the_prior_and_keys_its_cache(tmp_path):
+    """--lora-scope attention+resnets trains the instance LoRA on the ResNet convolutions too, on a copy of the
+    prior (the caller's keeps the attention projections); the adapter cache is keyed by the scope, so an
+    attention-only adapter is not reused for it (and is still reused for an attention-only run)."""
+    from apap_mi.deform import configured_prior
+    from apap_mi.prior.lora import LORA_TARGETS, SCOPE_TARGETS
+
+    m = grid_mesh(4)
+    e = Edit([20], m.V[[20]] + [0.0, 0.05, 0.0], [0], m.V[[0]])
+    prior = _tiny_prior()
+    cfg = DeformConfig(resolution=16, iters_first=2, iters_second=1, lora_steps=1, min_prior_gap=0.0,
+                       frame_every=0)
+    wide = configured_prior(dataclasses.replace(cfg, lora_scope="attention+resnets").resolved(m, e), prior)
+    plain = configured_prior(cfg.resolved(m, e), prior)
+    assert cfg.resolved(m, e).lora_scope == "attention"  # the paper's, in every preset row
+    assert wide is not prior and wide.lora.target_modules == SCOPE_TARGETS["attention+resnets"]
+    assert prior.lora.target_modules == LORA_TARGETS and plain.lora.target_modules == LORA_TARGETS
+
+    out = tmp_path / "run"
+    statuses = []
+    for scope in ("attention", "attention", "attention+resnets"):
+        deform(m, e, dataclasses.replace(cfg, lora_scope=scope), out_dir=out, prior=_tiny_prior(), progress=False)
+        statuses.append(json.loads((out / "report.json").read_text())["lora"]["status"])
+    assert statuses == ["trained", "loaded from cache", "trained"]
+
+
 def test_guidance_scale_reaches_the_sds_step_on_a_copy_of_the_prior():
     """--sds-guidance-scale sets s of the SDS step's CFG on a copy of the prior (the caller's keeps its own):
     the copy's SDS settings are those the run has without the flag with s replaced, and its SDS gradient

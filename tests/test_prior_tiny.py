@@ -478,6 +478,36 @@ def test_finetune_lowers_the_denoising_loss_and_adapter_round_trips(tmp_path):
         prior.save(tmp_path / "base")
 
 
+def test_resnet_scope_adapts_the_convolutions_fits_the_instance_closer_and_round_trips(tmp_path):
+    """``lora_scope='attention+resnets'`` (SCOPE_TARGETS) puts LoRA on both convolutions of every ResNet
+    block as well: with the same steps it lowers the denoising loss on the instance's renders further
+    than the attention projections alone (the control), and its adapter loads back exactly."""
+    from apap_mi.prior.lora import SCOPE_TARGETS, LoRATrainConfig
+
+    data = toy_renders(2)
+    images = torch.from_numpy(data.images[2:4]).permute(0, 3, 1, 2).float() / 255
+    masks = torch.from_numpy(data.masks[2:4])[:, None].float() / 255
+    after, priors = {}, {}
+    for scope, targets in SCOPE_TARGETS.items():
+        lora = LoRATrainConfig(rank=4, learning_rate=1e-2, target_modules=targets)
+        prior = TinyPrior.from_config(tiny_config(), seed=2, category="mug", lora=lora)
+        before = _fixed_loss(prior, images, masks)
+        prior.finetune(images, masks, steps=40, generator=torch.Generator().manual_seed(0), progress=False)
+        after[scope], priors[scope] = _fixed_loss(prior, images, masks) / before, prior
+    names = [n for n, _ in priors["attention+resnets"].unet.named_parameters() if "lora_A" in n]
+    assert any("resnets" in n and "conv1" in n for n in names) and any("resnets" in n and "conv2" in n for n in names)
+    assert not any("resnets" in n for n, _ in priors["attention"].unet.named_parameters() if "lora_A" in n)
+    assert after["attention+resnets"] < after["attention"] < 1, after
+
+    priors["attention+resnets"].save_adapter(tmp_path / "lora")
+    base = TinyPrior.from_config(tiny_config(), seed=2)
+    base.load_adapter(tmp_path / "lora")
+    x, t, y = torch.randn(2, 3, 8, 8), torch.tensor([5, 700]), torch.tensor([1, 2])
+    with torch.no_grad():
+        torch.testing.assert_close(base.unet(x, t, class_labels=y).sample,
+                                   priors["attention+resnets"].unet(x, t, class_labels=y).sample, rtol=0, atol=0)
+
+
 # -- the shipped weights ----------------------------------------------------------------------------
 def test_shipped_prior_loads_and_its_sds_gradient_reaches_the_image():
     prior = TinyPrior()

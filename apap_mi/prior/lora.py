@@ -41,6 +41,9 @@ from apap_mi.prior.base import composite
 
 LORA_TARGETS = ("to_q", "to_k", "to_v", "to_out.0")
 """Every attention projection of a diffusers UNet (self- and cross-attention), as the official script."""
+SCOPE_TARGETS = {"attention": LORA_TARGETS, "attention+resnets": LORA_TARGETS + ("conv1", "conv2")}
+"""The LoRA target modules of each ``DeformConfig.lora_scope`` (``apap_mi.presets.LORA_SCOPES``):
+``conv1``/``conv2`` are the two convolutions of every diffusers ResNet block."""
 ADAPTER_METADATA_KEY = "lora_adapter_metadata"
 """safetensors header entry where diffusers keeps the LoraConfig of each prefix."""
 _CONFIG_FIELDS = ("r", "lora_alpha", "target_modules", "init_lora_weights", "lora_dropout", "bias", "use_dora",
