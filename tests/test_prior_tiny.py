@@ -220,9 +220,13 @@ def test_channels_last_weights_predict_what_the_contiguous_network_does():
     assert (eps_c - other).abs().max() > 1e-3 and (eps_c - eps_u).abs().max() > 1e-3
 
 
-def _prior_with_adapter(seed: int = 2) -> TinyPrior:
-    """A tiny prior with a LoRA whose B is not zero, so that the adapter changes its predictions."""
-    prior = TinyPrior.from_config(tiny_config(), seed=seed, category="mug")
+def _prior_with_adapter(seed: int = 2, scope: str = "attention") -> TinyPrior:
+    """A tiny prior with a LoRA (on the layers of ``scope``) whose B is not zero, so that the adapter
+    changes its predictions."""
+    from apap_mi.prior.lora import SCOPE_TARGETS, LoRATrainConfig
+
+    prior = TinyPrior.from_config(tiny_config(), seed=seed, category="mug",
+                                  lora=LoRATrainConfig(target_modules=SCOPE_TARGETS[scope]))
     prior.finetune(torch.rand(2, 3, 16, 16), torch.ones(2, 1, 16, 16), steps=1,
                    generator=torch.Generator().manual_seed(0), progress=False)
     with torch.no_grad():
@@ -232,13 +236,15 @@ def _prior_with_adapter(seed: int = 2) -> TinyPrior:
     return prior
 
 
-def test_fixed_weights_predict_what_the_module_does_through_a_graph_made_once_per_shape():
-    """Inside fixed_weights() the noise predictions run a frozen graph of the UNet with its LoRA: the same
+@pytest.mark.parametrize("scope", ["attention", "attention+resnets"])
+def test_fixed_weights_predict_what_the_module_does_through_a_graph_made_once_per_shape(scope):
+    """Inside fixed_weights() the noise predictions run a frozen graph of the UNet with its LoRA folded into
+    its weights (on the attention projections, or on the ResNet convolutions too): the same
     numbers as the module for inputs other than those it was traced with (another x, t and class: nothing
     of the first call is baked in), and the same SDS and DDS losses and gradients. That the graph is what
     runs: with the module's forward broken after the first call, predictions of that shape still come;
     after the block they fail (the negative control). Training inside the block is refused."""
-    prior = _prior_with_adapter()
+    prior = _prior_with_adapter(scope=scope)
     g = torch.Generator().manual_seed(0)
     x1, x2 = torch.randn(3, 3, 8, 8, generator=g), torch.randn(3, 3, 8, 8, generator=g)
     t1, t2 = torch.tensor([10, 400, 900]), torch.tensor([700, 5, 333])
@@ -506,6 +512,24 @@ def test_resnet_scope_adapts_the_convolutions_fits_the_instance_closer_and_round
     with torch.no_grad():
         torch.testing.assert_close(base.unet(x, t, class_labels=y).sample,
                                    priors["attention+resnets"].unet(x, t, class_labels=y).sample, rtol=0, atol=0)
+
+
+def test_merged_copy_computes_what_the_adapted_network_does_and_leaves_it_as_it_is():
+    """merged_copy folds the LoRA into the base weights of a copy: the same predictions to float rounding,
+    and no tie to the original (whose adapter stays unmerged: zeroing its B changes it, not the copy)."""
+    from apap_mi.prior.lora import merged_copy
+
+    prior = _prior_with_adapter(scope="attention+resnets")
+    x, t, y = torch.randn(2, 3, 8, 8), torch.tensor([5, 700]), torch.tensor([1, 2])
+    merged = merged_copy(prior.unet)
+    with torch.no_grad():
+        want = prior.unet(x, t, class_labels=y).sample
+        torch.testing.assert_close(merged(x, t, class_labels=y).sample, want, rtol=0, atol=1e-6)
+        for name, p in prior.unet.named_parameters():
+            if "lora_B" in name:
+                p.zero_()
+        assert (prior.unet(x, t, class_labels=y).sample - want).abs().max() > 1e-3
+        torch.testing.assert_close(merged(x, t, class_labels=y).sample, want, rtol=0, atol=1e-6)
 
 
 # -- the shipped weights ----------------------------------------------------------------------------

@@ -164,6 +164,21 @@ def adapters_disabled(model: torch.nn.Module):
             m.enable_adapters(True)
 
 
+def merged_copy(model: torch.nn.Module) -> torch.nn.Module:
+    """A copy of ``model`` with every LoRA update folded into its base weights (W + (alpha/r) B A; peft's
+    ``merge``): it computes what ``model`` does, up to float rounding, with the cost of the model without
+    LoRA. ``model`` itself is left as it is."""
+    import copy
+
+    from peft.tuners.tuners_utils import BaseTunerLayer
+
+    merged = copy.deepcopy(model)
+    for m in merged.modules():
+        if isinstance(m, BaseTunerLayer) and not m.merged:
+            m.merge()
+    return merged
+
+
 def lora_parameters(model: torch.nn.Module) -> list[torch.nn.Parameter]:
     """The A and B matrices of every LoRA layer of ``model`` (the only trainable tensors after injection)."""
     return [p for name, p in model.named_parameters() if ".lora_A." in name or ".lora_B." in name]

@@ -183,6 +183,7 @@ class TinyPrior(Prior):
         self.category: str | None = None
         self.set_category(category)
         self._traces: dict | None = None  # input shape -> frozen graph, inside fixed_weights() only
+        self._merged: UNet2DModel | None = None  # what the graphs are made of, inside fixed_weights() only
 
     # -- classes -------------------------------------------------------------------------------------
     def class_index(self, category: str | None) -> int:
@@ -226,7 +227,9 @@ class TinyPrior(Prior):
         if traced and self._traces is not None and not (torch.is_grad_enabled() and x_t.requires_grad):
             key = (tuple(x_t.shape), x_t.dtype, x_t.device)
             if key not in self._traces:
-                self._traces[key] = frozen_trace(self.unet, x_t, t, labels)
+                if self._merged is None:  # the adapter folded into the weights, once per block
+                    self._merged = lora_lib.merged_copy(self.unet) if lora_lib.has_lora(self.unet) else self.unet
+                self._traces[key] = frozen_trace(self._merged, x_t, t, labels)
             graph = self._traces[key]
             if graph is not None:
                 return graph(x_t, t, labels)
@@ -235,8 +238,10 @@ class TinyPrior(Prior):
     @contextlib.contextmanager
     def fixed_weights(self):
         """Within the block, SDS's noise predictions (:meth:`predict_noise` of inputs that ask for no
-        gradient) run a frozen TorchScript graph of the UNet with its adapter (:func:`frozen_trace`), one
-        per input shape, made at that shape's first call (about a second): the same numbers, faster. A
+        gradient) run a frozen TorchScript graph of the UNet with its adapter folded into the weights
+        (:func:`apap_mi.prior.lora.merged_copy`, then :func:`frozen_trace`), one per input shape, made at
+        that shape's first call (about a second): the same numbers up to float rounding, faster (an
+        adapter on many layers then costs nothing per call). A
         graph is made for the weights of that moment (freezing may fold some into constants), so
         :meth:`finetune` and :meth:`load_adapter` are refused inside the block; the graphs are dropped
         when it ends. The gate's denoising error (adapters off) and sampling keep the module."""
@@ -247,7 +252,7 @@ class TinyPrior(Prior):
         try:
             yield self
         finally:
-            self._traces = None
+            self._traces = self._merged = None
 
     def _check_weights_may_change(self, what: str) -> None:
         if self._traces is not None:
