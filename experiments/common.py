@@ -52,7 +52,7 @@ import numpy as np  # noqa: E402
 import apap_mi  # noqa: E402,F401  (selects libLLVM before anything imports drjit)
 from apap_mi.config import default_device  # noqa: E402
 from apap_mi.presets import FIELDS as PRESET_FIELDS  # noqa: E402
-from apap_mi.presets import FIRST_STAGE_FIELDS  # noqa: E402
+from apap_mi.presets import FIELD_DEFAULTS, FIRST_STAGE_FIELDS  # noqa: E402
 from apap_mi.presets import default_preset, describe, preset  # noqa: E402
 from apap_mi.synth.benchmark import BENCHMARK_SEED_START, BenchmarkEdit  # noqa: E402
 
@@ -600,7 +600,9 @@ def stale_fields(root: Path, task_id: str, method: str, settings: RunSettings) -
     values = config.preset_values(json.loads(case.read_text())["dim"])
     used = ("preset",) + (PRESET_FIELDS if config.runs_second_stage else FIRST_STAGE_FIELDS)
     now = {f: values[f] for f in used}
-    return {f: (ran.get(f), v) for f, v in now.items() if v is not None and f in ran and ran[f] != v}
+    # a field the report lacks came after the run, which ran with that field's default (the paper's)
+    ran = {f: ran[f] if f in ran else FIELD_DEFAULTS.get(f) for f in now}
+    return {f: (ran[f], v) for f, v in now.items() if v is not None and ran[f] is not None and ran[f] != v}
 
 
 def set_aside_if_stale(root: Path, task_id: str, method: str, settings: RunSettings,

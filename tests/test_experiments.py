@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -199,6 +200,17 @@ def test_a_run_made_under_other_preset_values_is_set_aside_and_run_again(tmp_pat
     now = preset("tiny", "2d")
     assert common.stale_fields(root, task.id, "ours", tiny) == {"lr_second": (3e-4, now.lr_second),
                                                                 "optimizer_second": ("adam", now.optimizer_second)}
+    # a report made before a field existed ran with that field's default: stale only where the row now differs
+    report = json.loads((ours / "report.json").read_text())
+    report["config"] = {k: v for k, v in report["config"].items() if k not in ("lr_second", "optimizer_second",
+                                                                              "lora_scope")}
+    (ours / "report.json").write_text(json.dumps(report))
+    assert common.stale_fields(root, task.id, "ours", tiny) == {"optimizer_second": ("adam", now.optimizer_second)}
+    assert common.stale_fields(root, task.id, "ours_dds_1draw_nogate_res", tiny) == {}  # no such run
+    res = root / task.id / "ours_dds_1draw_nogate_res"
+    shutil.copytree(ours, res)
+    assert common.stale_fields(root, task.id, "ours_dds_1draw_nogate_res", tiny)["lora_scope"] == (
+        "attention", "attention+resnets")
     assert common.stale_fields(root, task.id, "ours_embedded_v1", tiny) == {}  # no such run: nothing to say
     assert common.stale_fields(root, task.id, "arap", tiny) == {}
 
