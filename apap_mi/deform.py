@@ -708,16 +708,18 @@ def make_gate(problem: Problem, config: DeformConfig, renderer, prior, backgroun
     return gate
 
 
-def gate_error(V: torch.Tensor, renderer, prior, device, backgrounds: int = 4, seed: int = 0) -> float:
+def gate_error(V: torch.Tensor, renderer, prior, device, backgrounds: int = 4, seed: int = 0,
+               adapted: bool = False) -> float:
     """The gate's score of a shape: the prior's denoising error of its renders from every view of the rig
-    over ``backgrounds`` random colours, with a generator seeded by ``seed`` (the same noise for any V)."""
+    over ``backgrounds`` random colours, with a generator seeded by ``seed`` (the same noise for any V);
+    without the instance adapter unless ``adapted``."""
     gen = torch.Generator().manual_seed(seed)
     colours = torch.rand(backgrounds, 3, generator=gen)
     with torch.no_grad():
         Vf = torch.as_tensor(V).detach().float()
         images = [renderer(Vf, view=v, seed=0, background=c.to(Vf.device), need_mask=False)[0].permute(2, 0, 1)
                   for v in range(renderer.num_views) for c in colours]
-        return float(prior.denoising_error(torch.stack(images).to(device), generator=gen))
+        return float(prior.denoising_error(torch.stack(images).to(device), generator=gen, adapted=adapted))
 
 
 def apply_trust_region(problem: Problem, config: DeformConfig, state: _State, renderer,

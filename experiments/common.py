@@ -185,6 +185,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # (the embedded prior's only attention works at 6 x 6 pixels, too coarse to learn an instance's thin parts).
     Method("ours_dds_1draw_nogate_res", "Ours (DDS, 1 draw, no gate, LoRA + resnets)",
            overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("lora_scope", "attention+resnets")) + _RUN_SECOND),
+    Method("ours_res", "Ours (LoRA + resnets)", overrides=(("lora_scope", "attention+resnets"),)),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
            + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",

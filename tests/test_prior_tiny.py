@@ -514,6 +514,20 @@ def test_resnet_scope_adapts_the_convolutions_fits_the_instance_closer_and_round
                                    priors["attention+resnets"].unet(x, t, class_labels=y).sample, rtol=0, atol=0)
 
 
+def test_denoising_error_leaves_the_adapter_out_unless_asked():
+    """The gate's denoising error is the family's (adapter off: as the prior without it); ``adapted`` keeps
+    the adapter on, which changes it (the control)."""
+    prior = _prior_with_adapter(scope="attention+resnets")
+    plain = TinyPrior.from_config(tiny_config(), seed=2, category="mug")
+    images = torch.rand(3, 3, 8, 8, generator=torch.Generator().manual_seed(4))
+
+    def err(p, **kw):
+        return float(p.denoising_error(images, timesteps=6, generator=torch.Generator().manual_seed(5), **kw))
+
+    assert err(prior) == pytest.approx(err(plain), rel=1e-6)
+    assert abs(err(prior, adapted=True) - err(plain)) > 1e-3 * err(plain)
+
+
 def test_merged_copy_computes_what_the_adapted_network_does_and_leaves_it_as_it_is():
     """merged_copy folds the LoRA into the base weights of a copy: the same predictions to float rounding,
     and no tie to the original (whose adapter stays unmerged: zeroing its B changes it, not the copy)."""

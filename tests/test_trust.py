@@ -278,7 +278,8 @@ def test_deform_skips_the_second_stage_where_the_gate_finds_nothing_to_correct(e
     prior = _tiny_prior()
     calls = []
 
-    def denoising_error(images, timesteps=24, generator=None):
+    def denoising_error(images, timesteps=24, generator=None, adapted=False):
+        assert not adapted  # the gate judges by the family, without the instance adapter
         calls.append(images.shape)
         return torch.tensor(errors[len(calls) - 1])
 

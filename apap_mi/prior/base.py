@@ -139,9 +139,10 @@ class Prior(abc.ABC):
         return contextlib.nullcontext()
 
     def denoising_error(self, images: torch.Tensor, timesteps: int = 24,
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+                        generator: torch.Generator | None = None, adapted: bool = False) -> torch.Tensor:
         """Scalar: how unlikely the prior finds (B, 3, H, W) images in [0, 1] (lower: more plausible), for
-        the SecondStage's gate (``DeformConfig.min_prior_gap``); the embedded prior implements it."""
+        the SecondStage's gate (``DeformConfig.min_prior_gap``), without any instance adapter (with it:
+        ``adapted``); the embedded prior implements it."""
         raise NotImplementedError(f"prior '{self.name}' has no denoising error; use --min-prior-gap 0")
 
     def finetune(

@@ -306,13 +306,14 @@ class TinyPrior(Prior):
         return lora_lib.denoising_loss(self._predict_for_label, x0, self.alphas_cumprod, generator)
 
     def denoising_error(self, images: torch.Tensor, timesteps: int = 24,
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+                        generator: torch.Generator | None = None, adapted: bool = False) -> torch.Tensor:
         """How unlikely the family model finds (B, 3, H, W) images in [0, 1]: the mean squared error of its
         class-conditional noise prediction, ||eps_theta(x_t; y, t) - eps||^2, over ``timesteps`` evenly
         spaced t in the SDS range (``sds.t_min``, ``sds.t_max``) and one eps per image and t (drawn from
         ``generator`` after whatever it has already given). The denoising term of the diffusion ELBO, without
-        any instance adapter (the family's judgement, not the source's). With the same generator state for
-        two images, the difference of their errors has little noise (common random numbers)."""
+        any instance adapter (the family's judgement, not the source's; ``adapted`` keeps the adapter on:
+        the adapted prior's judgement, ``experiments/lora_fit.py``). With the same generator state for two
+        images, the difference of their errors has little noise (common random numbers)."""
         x0 = to_model_space(images.to(self.device, torch.float32), self.image_size)
         T = self.config.num_train_timesteps
         lo, hi = timestep_range(self.sds)
@@ -321,7 +322,7 @@ class TinyPrior(Prior):
         eps = torch.randn(x0.shape, generator=generator, device="cpu").to(self.device)
         x_t = add_noise(x0, eps, self.alphas_cumprod[t.to(self.device)])
         errors = []
-        with torch.no_grad(), lora_lib.adapters_disabled(self.unet):
+        with torch.no_grad(), (contextlib.nullcontext() if adapted else lora_lib.adapters_disabled(self.unet)):
             for i in range(0, len(x0), 64):
                 errors.append((self._predict_for_label(x_t[i:i + 64], t[i:i + 64].to(self.device)) - eps[i:i + 64])
                               .square().mean(dim=(1, 2, 3)))
