@@ -719,7 +719,8 @@ def gate_error(V: torch.Tensor, renderer, prior, device, backgrounds: int = 4, s
         Vf = torch.as_tensor(V).detach().float()
         images = [renderer(Vf, view=v, seed=0, background=c.to(Vf.device), need_mask=False)[0].permute(2, 0, 1)
                   for v in range(renderer.num_views) for c in colours]
-        return float(prior.denoising_error(torch.stack(images).to(device), generator=gen, adapted=adapted))
+        extra = {"adapted": True} if adapted else {}  # a prior written before ``adapted`` existed still gates
+        return float(prior.denoising_error(torch.stack(images).to(device), generator=gen, **extra))
 
 
 def apply_trust_region(problem: Problem, config: DeformConfig, state: _State, renderer,
