@@ -578,6 +578,8 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     ("synth_plausibility", "synth_plausibility_embedded_lora_res",
      ["--name", "synth_plausibility_embedded_lora_res", "--n-reference", "60", "--edits-2d", "12", "--edits-3d", "0",
       "--methods", "ours_res", "lh_only", "arap"], (".md", ".csv", ".json")),
+    ("lora_fit", "lora_fit", ["--variants", "none:0", "attention:60", "attention+resnets:60", "attention:300"],
+     (".md", ".json")),
     ("synth_plausibility", "synth_plausibility_embedded_data240",
      ["--name", "synth_plausibility_embedded_data240", "--n-reference", "60", "--edits-2d", "12", "--edits-3d", "0",
       "--methods", "ours", "lh_only", "arap"], (".md", ".csv", ".json")),
