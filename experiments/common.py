@@ -1039,6 +1039,18 @@ def print_written(written: list[Path], figure: Path | None, from_json) -> None:
     print("[experiments] wrote " + ", ".join(str(p) for p in written + ([figure] if figure and not from_json else [])))
 
 
+def write_md_json(args, run, table) -> int:
+    """A script without a figure: ``run(args)`` (or ``--from-json``), then ``table(data)`` into STEM.md and
+    the data into STEM.json; returns the exit status."""
+    data, stem, _ = stored_or_run(args, run)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    written = [stem.with_suffix(".md"), stem.with_suffix(".json")]
+    written[0].write_text(table(data))
+    written[1].write_text(json.dumps(data, indent=1) + "\n")
+    print_written(written, None, args.from_json)
+    return 0
+
+
 def finished_pairs(rows: list[dict], ours: str = "ours", baseline: str = "arap") -> int:
     """Edits on which both ``ours`` and ``baseline`` finished (the user-study folders of a batch)."""
     done = lambda key: {r["task"] for r in rows if r["key"] == key and r.get("status") == "ok"}  # noqa: E731

@@ -141,14 +141,7 @@ def table(data: dict) -> str:
 
 
 def main(argv=None) -> int:
-    args = parse(argv)
-    data, stem, _ = common.stored_or_run(args, run)
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    written = [stem.with_suffix(".md"), stem.with_suffix(".json")]
-    written[0].write_text(table(data))
-    written[1].write_text(json.dumps(data, indent=1) + "\n")
-    common.print_written(written, None, args.from_json)
-    return 0
+    return common.write_md_json(parse(argv), run, table)
 
 
 if __name__ == "__main__":
