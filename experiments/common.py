@@ -120,6 +120,8 @@ METHODS: dict[str, Method] = {m.key: m for m in (
            overrides=(("skip_unknown", False), ("sds_variant", "dds")) + _TWO_DRAWS + _RUN_SECOND),
     # ... and whatever the embedded preset does now with --no-skip-unknown (and, in 3D, --no-skip-second-stage).
     Method("ours_unknown", "Ours (--no-skip-unknown)", overrides=(("skip_unknown", False),) + _RUN_SECOND),
+    Method("ours_unknown_res", "Ours (--no-skip-unknown, LoRA + resnets)",
+           overrides=(("skip_unknown", False), ("lora_scope", "attention+resnets")) + _RUN_SECOND),
     # The paper's SecondStage as it stands in the supplementary, whatever the prior's own preset says.
     Method("ours_paper", "Ours (paper's SecondStage)", overrides=(("preset", "paper"),)),
     # How strongly the SDS term acts (experiments/results/sds_strength.md): Adam normalises steps, so
