@@ -164,10 +164,10 @@ DEFAULT_PRESET: dict[str, str] = {"sd": "paper", "tiny": "embedded", "none": "pa
 """prior -> the preset it gets when ``DeformConfig.preset`` is None (the only place that names it)."""
 
 FIELDS = tuple(f.name for f in fields(Preset) if f.name != "source")
+"""The DeformConfig fields that a preset fills (each ``None`` in DeformConfig by default)."""
 FIELD_DEFAULTS = {f.name: f.default for f in fields(Preset) if f.name != "source" and f.default is not MISSING}
 """The value a preset field has where a row does not set it: the paper's, and what runs made before the
 field existed ran with (``experiments.common.stale_fields`` reads it for their reports)."""
-"""The DeformConfig fields that a preset fills (each ``None`` in DeformConfig by default)."""
 
 FIRST_STAGE_FIELDS = ("iters_first", "region_handles", "region_anchors", "keep_planar")
 """The preset fields that a run without a SecondStage (L_h only) depends on; the others shape the SecondStage."""
