@@ -804,6 +804,23 @@ def _make_sds_term(renderer, prior, config: DeformConfig, V_source=None):
     return sds_term
 
 
+def train_instance_adapter(prior, renderer, V, config: DeformConfig, progress: bool) -> tuple[list[float], float]:
+    """``config.lora_steps`` LoRA steps (seeded by ``config.seed``) on the renders of vertices V from every view
+    of the rig over black, with their masks: (the loss of every step, seconds of training)."""
+    V0 = torch.as_tensor(V, dtype=torch.float32)
+    images, masks = [], []
+    with torch.no_grad():
+        for view in range(renderer.num_views):
+            rgb, mask = renderer(V0, view=view, seed=config.seed, background=None, need_mask=True)
+            images.append(rgb.permute(2, 0, 1))
+            masks.append(mask[None])
+    t0 = time.perf_counter()
+    losses = prior.finetune(torch.stack(images).to(config.device), torch.stack(masks).to(config.device),
+                            steps=config.lora_steps, generator=torch.Generator().manual_seed(config.seed),
+                            progress=progress)
+    return losses, time.perf_counter() - t0
+
+
 def _instance_adaptation(prior, renderer, mesh: Mesh, config: DeformConfig, out: Path | None, progress: bool):
     """LoRA on renders of the source from the rig's views; cached in ``out/lora``."""
     if not prior.supports_finetune:
@@ -820,19 +837,8 @@ def _instance_adaptation(prior, renderer, mesh: Mesh, config: DeformConfig, out:
         if json.loads((cache / "apap_mi_cache.json").read_text()) == key:
             prior.load_adapter(cache)
             return {"status": "loaded from cache", "dir": str(cache), **key}
-    V0 = torch.as_tensor(mesh.V, dtype=torch.float32)
-    images, masks = [], []
-    with torch.no_grad():
-        for view in range(renderer.num_views):
-            rgb, mask = renderer(V0, view=view, seed=config.seed, background=None, need_mask=True)
-            images.append(rgb.permute(2, 0, 1))
-            masks.append(mask[None])
-    images = torch.stack(images).to(config.device)
-    masks = torch.stack(masks).to(config.device)
-    t0 = time.perf_counter()
-    losses = prior.finetune(images, masks, steps=config.lora_steps,
-                            generator=torch.Generator().manual_seed(config.seed), progress=progress)
-    info = {"status": "trained", "seconds": time.perf_counter() - t0, "loss_first": losses[0] if losses else None,
+    losses, seconds = train_instance_adapter(prior, renderer, mesh.V, config, progress)
+    info = {"status": "trained", "seconds": seconds, "loss_first": losses[0] if losses else None,
             "loss_last": losses[-1] if losses else None, **key}
     if cache is not None:
         prior.save_adapter(cache)

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -50,35 +49,24 @@ def parse(argv):
 
 
 def task_rows(folder: Path, variants: list[str], baseline: str, model: str | None) -> list[dict]:
-    import torch
-
     from apap_mi.config import DeformConfig
-    from apap_mi.deform import build_renderers, configured_prior, gate_error
+    from apap_mi.deform import build_renderers, configured_prior, gate_error, train_instance_adapter
     from apap_mi.prior.tiny import TinyPrior
 
     inst = common.load_instance(folder)
     V0, Vh = inst.source.V, common.load_result(folder.parent, folder.name, baseline)
-    rows, plain = [], None
+    rows, plain, renderer = [], None, None
     for variant in variants:
         scope, steps = variant.split(":")
-        config = DeformConfig(prior="tiny", model=model, object_name=inst.object_name,
+        config = DeformConfig(prior="tiny", model=model, object_name=inst.object_name, lora_steps=int(steps),
                               lora_scope=None if scope == "none" else scope).resolved(inst.source, inst.edit)
-        prior = configured_prior(config, TinyPrior(model, object_name=inst.object_name))
+        prior = configured_prior(config, TinyPrior(model, object_name=inst.object_name))  # a fresh adapter
         config = config.resolved(inst.source, inst.edit, prior)
-        renderer, _ = build_renderers(inst.source, config, pictures_needed=False)
+        if renderer is None:  # the scope and steps do not change what the prior sees
+            renderer, _ = build_renderers(inst.source, config, pictures_needed=False)
         seconds = 0.0
         if scope != "none":
-            images, masks = [], []
-            with torch.no_grad():
-                for view in range(renderer.num_views):
-                    rgb, mask = renderer(torch.as_tensor(V0, dtype=torch.float32), view=view, seed=config.seed,
-                                         background=None, need_mask=True)
-                    images.append(rgb.permute(2, 0, 1))
-                    masks.append(mask[None])
-            t0 = time.perf_counter()
-            prior.finetune(torch.stack(images), torch.stack(masks), steps=int(steps),
-                           generator=torch.Generator().manual_seed(config.seed), progress=False)
-            seconds = time.perf_counter() - t0
+            _, seconds = train_instance_adapter(prior, renderer, V0, config, progress=False)
         e0, eh = (gate_error(V, renderer, prior, config.device, adapted=True) for V in (V0, Vh))
         plain = e0 if scope == "none" else plain
         rows.append({"task": folder.name, "category": inst.category, "scope": scope, "steps": int(steps),
