@@ -606,3 +606,29 @@ def test_stored_tables_regenerate_from_their_json(tmp_path, name, stem, flags, s
     assert script(name).main(["--from-json", str(results / f"{stem}.json"), "--out", str(tmp_path), *flags]) == 0
     for suffix in suffixes:
         assert (tmp_path / f"{stem}{suffix}").read_bytes() == (results / f"{stem}{suffix}").read_bytes(), suffix
+
+
+def test_gate_threshold_scores_a_gate_exactly_from_ungated_runs():
+    """A gate at tau takes the ungated result where gap >= tau and L_h only's elsewhere: no gate gives the
+    ungated win counts, a gate above every gap gives only ties, and the rule prefers the current threshold."""
+    gt = script("gate_threshold")
+    metrics = lambda c, f: {"chamfer_to_intended": c, "family_distance": f, "iou_distance_to_intended": 0.1,  # noqa: E731
+                            "giqa": 0.1}
+    edits = [  # gap, SecondStage (Chamfer, family), L_h only (Chamfer, family)
+        {"task": "a", "gap": 0.30, "ungated": metrics(0.01, 0.10), "baseline": metrics(0.02, 0.20)},  # helped
+        {"task": "b", "gap": 0.12, "ungated": metrics(0.03, 0.10), "baseline": metrics(0.02, 0.20)},  # mixed
+        {"task": "c", "gap": 0.04, "ungated": metrics(0.01, 0.10), "baseline": metrics(0.02, 0.20)},  # helped
+        {"task": "d", "gap": 0.01, "ungated": metrics(0.05, 0.30), "baseline": metrics(0.02, 0.20)},  # harmed
+    ]
+    none, high = gt.score(edits, -1.0), gt.score(edits, 1.0)
+    assert none["runs"] == 4 and none["chamfer_to_intended"] == {"better": 2, "tie": 0, "worse": 2}
+    assert none["family_distance"] == {"better": 3, "tie": 0, "worse": 1} and none["net"] == 2
+    assert high["runs"] == 0 and high["net"] == 0 and high["chamfer_to_intended"]["tie"] == 4
+    assert high["mean_chamfer_to_intended"] == pytest.approx(0.02)
+    mid = gt.score(edits, 0.03)  # runs on a, b, c: d (the harmed one) keeps L_h only's result
+    assert mid["runs"] == 3 and mid["net"] == 4
+    assert mid["mean_chamfer_to_intended"] == pytest.approx((0.01 + 0.03 + 0.01 + 0.02) / 4)
+    scores = [gt.score(edits, t) for t in (-1.0, 0.0, 0.03, 0.1, 0.2)]
+    assert gt.choose(scores, current=0.1)["tau"] == 0.03  # the most net wins
+    tied = [gt.score(edits, t) for t in (0.02, 0.03)]  # the same edits run: equal scores, the highest is taken
+    assert gt.choose(tied, current=0.1)["tau"] == 0.03 and gt.choose(tied, current=0.02)["tau"] == 0.02
