@@ -595,6 +595,15 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
                                                    "ours_dds_cfg_10", "ours_dds_cfg_1", "ours_dds_1draw", "lh_only"],
      (".md", ".csv", ".json")),
     ("bench_embedded_unet", "bench_embedded_unet", [], (".md", ".json")),
+    ("synth_plausibility", "validation_gate24", ["--split", "validation", "--edits-2d", "24", "--edits-3d", "0",
+                                                  "--name", "validation_gate24", "--n-reference", "60", "--methods",
+                                                  "ours_dds_1draw", "ours_dds_1draw_nogate", "lh_only"],
+     (".md", ".csv", ".json")),
+    ("synth_plausibility", "validation_gate24_seed1", ["--split", "validation", "--edits-2d", "24", "--edits-3d", "0",
+                                                        "--name", "validation_gate24_seed1", "--n-reference", "60",
+                                                        "--seed", "1", "--methods", "ours_dds_1draw_nogate", "lh_only"],
+     (".md", ".csv", ".json")),
+    ("gate_threshold", "gate_threshold", [], (".md", ".json")),
     ("complex_deform", "complex_deform", [], (".md", ".json")),
 ]
 
