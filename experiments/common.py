@@ -188,6 +188,9 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours_dds_1draw_nogate_res", "Ours (DDS, 1 draw, no gate, LoRA + resnets)",
            overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("lora_scope", "attention+resnets")) + _RUN_SECOND),
     Method("ours_res", "Ours (LoRA + resnets)", overrides=(("lora_scope", "attention+resnets"),)),
+    # ... with three times the Large Steps smoothing length of the SecondStage's gradient of J (the bowed stool legs,
+    # shelves and outlines of the 24-edit gate study): the default's gate, so only the edits it lets through differ.
+    Method("ours_smooth_0.15", "Ours (smoothing length 0.15)", overrides=(("smooth_length", 0.15),)),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
            + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",
