@@ -576,6 +576,7 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     _validation_2d("validation_gate24", "ours_dds_1draw", "ours_dds_1draw_nogate", "lh_only", edits=24),
     _validation_2d("validation_gate24_seed1", "ours_dds_1draw_nogate", "lh_only", edits=24, seed=1),
     ("gate_threshold", "gate_threshold", [], (".md", ".json")),
+    _validation_2d("validation_smooth015", "ours_smooth_0.15", "ours_dds_1draw", "lh_only", edits=24),
     ("complex_deform", "complex_deform", [], (".md", ".json")),
 ]
 
