@@ -117,7 +117,8 @@ _TINY_OFFICIAL = "the released code's schedule (see the sd rows); renders at twi
 _EMBEDDED = dict(sds_t_max=0.5, lr_second=3e-4, sds_draws=2, smooth_length=0.05, trust_iou=0.9, skip_unknown=True)
 # In 2D, Large Steps' uniform Adam (one step normaliser for all of J: weakly pushed faces move less) at
 # lr 1e-3, and the gate: no SecondStage where the prior finds the L_h result within 10% as plausible as
-# the source (gate_validation.md: 8 validation 2D edits).
+# the source (gate_validation.md: 8 validation 2D edits). Set again under DDS on 24 validation edits with two
+# seeds (gate_threshold.md): 0.1 ties 0.05 and 0.075 for the most wins minus losses against L_h only, and stays.
 # Since then, in 2D, the delta denoising score against the source's renders in place of SDS (validation_dds.md:
 # on the same 8 edits as many wins against L_h only as SDS, 3 + 5 by Chamfer and family distance against 4 + 4,
 # no loss by the family distance, and the better means of family distance, 1 - IoU and GIQA; SDS kept the

@@ -129,7 +129,7 @@ def prior_gate(error_source: float, error_first: float, min_gap: float) -> GateR
 
     The source is the user's own shape, plausible by definition; an L_h result that the prior scores as
     well leaves SDS nothing to correct, only noise to add (APAP-Synth validation edits:
-    ``experiments/results/gate_validation.md``).
+    ``experiments/results/gate_validation.md``; its threshold: ``gate_threshold.md``).
     """
     if not (error_source > 0 and math.isfinite(error_source) and math.isfinite(error_first)):
         raise ValueError(f"denoising errors must be finite and the source's positive, got {error_source}, {error_first}")
