@@ -933,23 +933,24 @@ def summarise(rows: list[dict], keys: list[str], metrics: list[str]) -> list[dic
     return out
 
 
+TIE = 1e-6
+"""Differences below this count as ties in the per-edit comparisons of the APAP-Synth tables."""
+
+
+def outcome(mine: float, other: float, higher_is_better: bool, tol: float = 0.0) -> int:
+    """+1 where ``mine`` is better than ``other`` by more than ``tol``, -1 where worse, 0 (a tie) otherwise."""
+    d = mine - other if higher_is_better else other - mine
+    return 1 if d > tol else (-1 if d < -tol else 0)
+
+
 def wins(rows: list[dict], ours: str, other: str, metric: str, higher_is_better: bool, tol: float = 0.0) -> dict:
     """On how many edits ``ours`` beats / ties / loses to ``other`` on ``metric`` (both finished)."""
     by = {}
     for r in rows:
         if r.get("status") == "ok" and r.get(metric) is not None:
             by.setdefault(r["task"], {})[r["key"]] = r[metric]
-    better = worse = tie = 0
-    for vals in by.values():
-        if ours in vals and other in vals:
-            d = vals[ours] - vals[other]
-            d = d if higher_is_better else -d
-            if d > tol:
-                better += 1
-            elif d < -tol:
-                worse += 1
-            else:
-                tie += 1
+    signs = [outcome(v[ours], v[other], higher_is_better, tol) for v in by.values() if ours in v and other in v]
+    better, tie, worse = signs.count(1), signs.count(0), signs.count(-1)
     return {"better": better, "tie": tie, "worse": worse, "n": better + tie + worse}
 
 
@@ -1045,14 +1046,14 @@ def print_written(written: list[Path], figure: Path | None, from_json) -> None:
 
 
 def write_md_json(args, run, table) -> int:
-    """A script without a figure: ``run(args)`` (or ``--from-json``), then ``table(data)`` into STEM.md and
-    the data into STEM.json; returns the exit status."""
-    data, stem, _ = stored_or_run(args, run)
+    """``run(args)`` (or ``--from-json``), then ``table(data)`` into STEM.md and the data into STEM.json; a
+    figure that ``run`` drew is listed with them. Returns the exit status."""
+    data, stem, figure = stored_or_run(args, run)
     stem.parent.mkdir(parents=True, exist_ok=True)
     written = [stem.with_suffix(".md"), stem.with_suffix(".json")]
     written[0].write_text(table(data))
     written[1].write_text(json.dumps(data, indent=1) + "\n")
-    print_written(written, None, args.from_json)
+    print_written(written, figure, args.from_json)
     return 0
 
 

@@ -30,6 +30,8 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from experiments import common  # noqa: E402
@@ -40,8 +42,6 @@ MEANS = {"chamfer_to_intended": "Chamfer ↓", "family_distance": "dist. to fami
          "iou_distance_to_intended": "1−IoU ↓", "giqa": "k-NN GIQA ↑"}
 THRESHOLDS = (-1.0, 0.0, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2)
 """Thresholds tried (-1: no gate: every gap is above it)."""
-TIE = 1e-6
-"""Differences below this count as ties (as ``synth_plausibility.TIE``)."""
 
 
 def parse(argv):
@@ -71,18 +71,13 @@ def gated_choice(edits: list[dict], tau: float) -> list[dict]:
             for e in edits]
 
 
-def compare(mine: float, other: float) -> int:
-    """+1 where ``mine`` is lower than ``other`` by more than TIE, -1 where higher, 0 otherwise."""
-    return 1 if other - mine > TIE else (-1 if mine - other > TIE else 0)
-
-
 def score(edits: list[dict], tau: float) -> dict:
     """Win counts against L_h only by each of :data:`METRICS`, the means of :data:`MEANS`, and the edits the
     SecondStage runs on, for a gate at ``tau``."""
     chosen = gated_choice(edits, tau)
     out = {"tau": tau, "runs": sum(c["runs"] for c in chosen)}
     for m in METRICS:
-        signs = [compare(c["metrics"][m], e["baseline"][m]) for c, e in zip(chosen, edits)]
+        signs = [common.outcome(c["metrics"][m], e["baseline"][m], False, common.TIE) for c, e in zip(chosen, edits)]
         out[m] = {"better": signs.count(1), "tie": signs.count(0), "worse": signs.count(-1)}
     out["net"] = sum(out[m]["better"] - out[m]["worse"] for m in METRICS)
     for m in MEANS:
@@ -104,18 +99,15 @@ def batch_edits(batch: dict, gated: str, ungated: str, baseline: str,
     """Per edit of ``batch`` with the ungated method and the baseline finished and a gated run in ``gap_runs``
     (default: the batch's runs): its gap and the ungated and L_h only metrics; and the largest vertex difference
     between a gated run that ran the SecondStage and the ungated run (where both are in the batch's runs)."""
-    import numpy as np
-
     runs = Path(batch["runs"])
     gap_runs = runs if gap_runs is None else Path(gap_runs)
     rows = {(r["task"], r["key"]): r for r in batch["dims"]["2d"]["rows"] if r.get("status") == "ok"}
-    edits, check = [], 0.0
+    edits, check, keep = [], 0.0, list(METRICS) + list(MEANS)
     for task in batch["dims"]["2d"]["tasks"]:
         report = gap_runs / task / gated / "report.json"
         if not all((task, k) in rows for k in (ungated, baseline)) or not report.is_file():
             continue
         gate = json.loads(report.read_text())["safeguards"]["gate"]
-        keep = list(METRICS) + list(MEANS)
         edits.append({"task": task, "seed": batch["settings"]["seed"], "category": rows[(task, baseline)]["category"],
                       "gap": gate["gap"],
                       "ungated": {m: rows[(task, ungated)].get(m) for m in keep},
@@ -137,17 +129,17 @@ def run(args):
     if not edits:
         raise SystemExit(f"error: no edit of {args.batch} has {args.ungated}, {args.baseline} and a gated run ({args.gated})")
     data = {"settings": {"batch": [str(b) for b in args.batch], "runs": runs, "gap_runs": args.gap_runs and str(args.gap_runs),
-                         "gated": args.gated, "ungated": args.ungated,
+                         "name": args.name, "gated": args.gated, "ungated": args.ungated,
                          "baseline": args.baseline, "thresholds": args.thresholds, "current": args.current},
             "check_max_vertex_difference": check, "edits": edits,
             "scores": [score(edits, t) for t in args.thresholds]}
     stem = args.out / args.name
     stem.parent.mkdir(parents=True, exist_ok=True)
-    figure(edits, args.thresholds, args.current, choose(data["scores"], args.current)["tau"], stem.with_suffix(".png"))
+    figure(edits, args.current, choose(data["scores"], args.current)["tau"], stem.with_suffix(".png"))
     return data, stem, stem.with_suffix(".png")
 
 
-def figure(edits: list[dict], thresholds: list[float], current: float, chosen: float, path: Path) -> None:
+def figure(edits: list[dict], current: float, chosen: float, path: Path) -> None:
     """Per edit: the prior's gap (x) against how much the SecondStage changed each measure from L_h only's (y)."""
     import matplotlib
 
@@ -159,7 +151,7 @@ def figure(edits: list[dict], thresholds: list[float], current: float, chosen: f
         x = [e["gap"] for e in edits]
         y = [e["ungated"][m] - e["baseline"][m] for e in edits]
         ax.axhline(0.0, color="0.6", lw=0.8)
-        ax.scatter(x, y, c=["tab:green" if v < -TIE else ("tab:red" if v > TIE else "0.5") for v in y], s=22)
+        ax.scatter(x, y, c=["tab:green" if v < -common.TIE else ("tab:red" if v > common.TIE else "0.5") for v in y], s=22)
         for xi, yi, e in zip(x, y, edits):
             ax.annotate(e["category"], (xi, yi), fontsize=6, xytext=(2, 2), textcoords="offset points")
         ax.axvline(current, color="k", ls="--", lw=0.8, label=f"threshold now ({current:g})")
@@ -174,7 +166,7 @@ def figure(edits: list[dict], thresholds: list[float], current: float, chosen: f
     plt.close(fig)
 
 
-def table(data: dict, figure_name: str) -> str:
+def table(data: dict) -> str:
     s = data["settings"]
     chosen = choose(data["scores"], s["current"])
     n = len(data["edits"])
@@ -210,18 +202,12 @@ def table(data: dict, figure_name: str) -> str:
     for e in sorted(data["edits"], key=lambda e: (e["gap"], e["seed"])):
         lines.append(f"| {e['task']} | {e['seed']} | {e['gap']:+.1%} | " + " | ".join(
             f"{e['baseline'][m]:.4f} → {e['ungated'][m]:.4f}" for m in METRICS) + " |")
-    lines += ["", f"![gap against effect]({figure_name})", ""]
+    lines += ["", f"![gap against effect]({s['name']}.png)", ""]
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-    args = parse(argv)
-    data, stem, fig = common.stored_or_run(args, run)
-    written = [stem.with_suffix(".md"), stem.with_suffix(".json")]
-    written[0].write_text(table(data, f"{stem.name}.png"))
-    written[1].write_text(json.dumps(data, indent=1) + "\n")
-    common.print_written(written, fig, args.from_json)
-    return 0
+    return common.write_md_json(parse(argv), run, table)
 
 
 if __name__ == "__main__":

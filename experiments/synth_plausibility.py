@@ -52,8 +52,6 @@ METRICS = {  # key -> (header, higher is better)
     "family_distance": ("dist. to family ↓", False),
     "giqa": ("k-NN GIQA ↑", True),
 }
-TIE = 1e-6
-"""Differences below this count as ties in the per-edit comparison."""
 
 
 def parse(argv):
@@ -133,7 +131,7 @@ def dim_sections(dim: str, entry: dict, methods: list[str], figure: Path | None)
             for m in metric_keys:
                 if m not in METRICS:
                     continue
-                w = common.wins(rows, method, other, m, METRICS[m][1], tol=TIE)
+                w = common.wins(rows, method, other, m, METRICS[m][1], tol=common.TIE)
                 win_rows.append({"method": common.METHODS[method].label, "vs": common.METHODS[other].label,
                                  "metric": METRICS[m][0], **w})
     n = len(entry["tasks"])
