@@ -127,7 +127,7 @@ def run(args):
         found, diff = batch_edits(batch, args.gated, args.ungated, args.baseline, args.gap_runs)
         edits, check, runs = edits + found, max(check, diff), runs + [batch["runs"]]
     if not edits:
-        raise SystemExit(f"error: no edit of {args.batch} has {args.ungated}, {args.baseline} and a gated run ({args.gated})")
+        raise SystemExit(f"error: no edit of {', '.join(map(str, args.batch))} has {args.ungated}, {args.baseline} and a gated run ({args.gated})")
     data = {"settings": {"batch": [str(b) for b in args.batch], "runs": runs, "gap_runs": args.gap_runs and str(args.gap_runs),
                          "name": args.name, "gated": args.gated, "ungated": args.ungated,
                          "baseline": args.baseline, "thresholds": args.thresholds, "current": args.current},
