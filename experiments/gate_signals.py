@@ -72,20 +72,43 @@ ALPHAS = (0.25, 0.5, 0.75)
 """Fractions of the SecondStage's change at which the partial results are measured."""
 
 
-def task_signals(folder: Path, sds_method: str, baseline: str, draws: int, model: str | None) -> dict:
+def gate_setup(folder: Path, baseline: str, model: str | None):
+    """The edit of a run folder, the baseline's result V_h, and the embedded prior (``model``: its weights
+    folder, None: shipped) with the default's renderer for that edit."""
     from apap_mi.config import DeformConfig
-    from apap_mi.deform import build_renderers, configured_prior, gate_error
+    from apap_mi.deform import build_renderers, configured_prior
 
     inst = common.load_instance(folder)
-    V0 = inst.source.V
     Vh = common.load_result(folder.parent, folder.name, baseline)
+    if Vh is None:
+        raise SystemExit(f"error: {folder / baseline} has no result.npz: finish that batch first")
     config = DeformConfig(prior="tiny", model=model, object_name=inst.object_name).resolved(inst.source, inst.edit)
     prior = configured_prior(config)
     config = config.resolved(inst.source, inst.edit, prior)
     renderer, _ = build_renderers(inst.source, config, pictures_needed=False)
-    e0, eh = (gate_error(V, renderer, prior, config.device) for V in (V0, Vh))
+    return inst, Vh, prior, renderer, config.device
+
+
+def gap(V0: np.ndarray, Vh: np.ndarray, renderer, prior, device) -> float:
+    """The gate's gap err(V_h) / err(V_0) - 1, with its own :func:`apap_mi.deform.gate_error` (the same
+    noise for both shapes)."""
+    from apap_mi.deform import gate_error
+
+    e0, eh = (gate_error(V, renderer, prior, device) for V in (V0, Vh))
+    return eh / e0 - 1
+
+
+def edit_gap(folder: Path, baseline: str, model: str | None) -> float:
+    """:func:`gap` for the edit of a run folder, V_h being the baseline's result there."""
+    inst, Vh, prior, renderer, device = gate_setup(folder, baseline, model)
+    return gap(inst.source.V, Vh, renderer, prior, device)
+
+
+def task_signals(folder: Path, sds_method: str, baseline: str, draws: int, model: str | None) -> dict:
+    inst, Vh, prior, renderer, device = gate_setup(folder, baseline, model)
+    V0 = inst.source.V
     g0, gh = mean_pull(V0, renderer, prior, draws), mean_pull(Vh, renderer, prior, draws)
-    row = {"task": folder.name, "category": inst.category, "gap": eh / e0 - 1,
+    row = {"task": folder.name, "category": inst.category, "gap": gap(V0, Vh, renderer, prior, device),
            "pull": float(np.linalg.norm(gh) / np.linalg.norm(g0))}
     if inst.target is not None:
         from scipy.spatial import cKDTree

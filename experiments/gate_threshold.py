@@ -51,6 +51,10 @@ def parse(argv):
     p.add_argument("--gap-runs", type=Path,
                    help="the runs folder whose gated runs give the gaps (default: each batch's own); the gap does not "
                    "depend on the run's seed (the gate's noise is seeded alike for every run and L_h only is deterministic)")
+    p.add_argument("--gaps-from-prior", action="store_true",
+                   help="compute each edit's gap with the batch's prior weights (the gate's own error on the L_h only "
+                   "result and the source: gate_signals.edit_gap) where the batch has no gated runs, e.g. for new "
+                   "weights; the check against gated runs is then not made")
     p.add_argument("--gated", default="ours_dds_1draw", help="the method with the gate (gives the gaps)")
     p.add_argument("--ungated", default="ours_dds_1draw_nogate", help="the same settings without it")
     p.add_argument("--baseline", default="lh_only")
@@ -95,24 +99,28 @@ def choose(scores: list[dict], current: float) -> dict:
 
 
 def batch_edits(batch: dict, gated: str, ungated: str, baseline: str,
-                gap_runs: Path | None = None) -> tuple[list[dict], float]:
+                gap_runs: Path | None = None, gap_of=None) -> tuple[list[dict], float | None]:
     """Per edit of ``batch`` with the ungated method and the baseline finished and a gated run in ``gap_runs``
     (default: the batch's runs): its gap and the ungated and L_h only metrics; and the largest vertex difference
-    between a gated run that ran the SecondStage and the ungated run (where both are in the batch's runs)."""
+    between a gated run that ran the SecondStage and the ungated run (where both are in the batch's runs).
+
+    ``gap_of(folder)``, where given, computes an edit's gap from its run folder instead (no gated run is then
+    read, and the difference is None)."""
     runs = Path(batch["runs"])
     gap_runs = runs if gap_runs is None else Path(gap_runs)
     rows = {(r["task"], r["key"]): r for r in batch["dims"]["2d"]["rows"] if r.get("status") == "ok"}
-    edits, check, keep = [], 0.0, list(METRICS) + list(MEANS)
+    edits, check, keep = [], 0.0 if gap_of is None else None, list(METRICS) + list(MEANS)
     for task in batch["dims"]["2d"]["tasks"]:
         report = gap_runs / task / gated / "report.json"
-        if not all((task, k) in rows for k in (ungated, baseline)) or not report.is_file():
+        if not all((task, k) in rows for k in (ungated, baseline)) or (gap_of is None and not report.is_file()):
             continue
-        gate = json.loads(report.read_text())["safeguards"]["gate"]
+        gate = (json.loads(report.read_text())["safeguards"]["gate"] if gap_of is None
+                else {"gap": gap_of(runs / task), "runs_second_stage": False})
         edits.append({"task": task, "seed": batch["settings"]["seed"], "category": rows[(task, baseline)]["category"],
                       "gap": gate["gap"],
                       "ungated": {m: rows[(task, ungated)].get(m) for m in keep},
                       "baseline": {m: rows[(task, baseline)].get(m) for m in keep}})
-        if gate["runs_second_stage"] and (runs / task / gated / "result.npz").is_file():
+        if gap_of is None and gate["runs_second_stage"] and (runs / task / gated / "result.npz").is_file():
             a, b = (np.load(runs / task / k / "result.npz")["V"] for k in (gated, ungated))
             check = max(check, float(np.abs(a - b).max()))
     return edits, check
@@ -124,11 +132,19 @@ def run(args):
     edits, check, runs = [], 0.0, []
     for path in args.batch:
         batch = json.loads(path.read_text())
-        found, diff = batch_edits(batch, args.gated, args.ungated, args.baseline, args.gap_runs)
-        edits, check, runs = edits + found, max(check, diff), runs + [batch["runs"]]
+        gap_of = None
+        if args.gaps_from_prior:
+            from experiments.gate_signals import edit_gap
+
+            model = batch["settings"].get("model")
+            gap_of = lambda folder, model=model: edit_gap(folder, args.baseline, model)  # noqa: E731
+        found, diff = batch_edits(batch, args.gated, args.ungated, args.baseline, args.gap_runs, gap_of)
+        edits, runs = edits + found, runs + [batch["runs"]]
+        check = None if diff is None or check is None else max(check, diff)
     if not edits:
         raise SystemExit(f"error: no edit of {', '.join(map(str, args.batch))} has {args.ungated}, {args.baseline} and a gated run ({args.gated})")
     data = {"settings": {"batch": [str(b) for b in args.batch], "runs": runs, "gap_runs": args.gap_runs and str(args.gap_runs),
+                         "gaps_from_prior": args.gaps_from_prior,
                          "name": args.name, "gated": args.gated, "ungated": args.ungated,
                          "baseline": args.baseline, "thresholds": args.thresholds, "current": args.current},
             "check_max_vertex_difference": check, "edits": edits,
@@ -181,11 +197,15 @@ def table(data: dict) -> str:
     tasks = len({e["task"] for e in data["edits"]})
     lines = [f"# The 2D gate's threshold: {tasks} validation edits, seed{'s' if len(seeds) > 1 else ''} "
              f"{', '.join(map(str, seeds))} ({n} runs)", "",
-             "Batches " + ", ".join(f"`{b}`" for b in s["batch"]) + ": gaps from `" + s["gated"] + "` runs"
-             + (f" in `{s['gap_runs']}`" if s.get("gap_runs") else "") + f", the SecondStage from `{s['ungated']}`, "
+             "Batches " + ", ".join(f"`{b}`" for b in s["batch"]) + ": gaps "
+             + ("computed with each batch's prior weights from its L_h only result and the source (the gate's own "
+                "error)" if s.get("gaps_from_prior") else f"from `{s['gated']}` runs"
+                + (f" in `{s['gap_runs']}`" if s.get("gap_runs") else ""))
+             + f", the SecondStage from `{s['ungated']}`, "
              f"against `{s['baseline']}`. A gate at tau keeps the SecondStage's result where gap >= tau and L_h only's "
-             f"elsewhere. Check: a gated run that ran the SecondStage differs from the ungated run by at most "
-             f"{data['check_max_vertex_difference']:.1e} in any vertex coordinate (normalised units).", "",
+             "elsewhere. " + ("Check: not made (no gated runs)." if data["check_max_vertex_difference"] is None else
+                              "Check: a gated run that ran the SecondStage differs from the ungated run by at most "
+                              f"{data['check_max_vertex_difference']:.1e} in any vertex coordinate (normalised units)."), "",
              "| threshold | SecondStages | Chamfer vs L_h only (better/tie/worse) | family vs L_h only | wins − losses "
              "| " + " | ".join(MEANS.values()) + " |",
              "|---|---|---|---|---|" + "---|" * len(MEANS)]

@@ -614,3 +614,25 @@ def test_gate_threshold_scores_a_gate_exactly_from_ungated_runs():
     assert gt.choose(scores, current=0.1)["tau"] == 0.03  # the most net wins
     tied = [gt.score(edits, t) for t in (0.02, 0.03)]  # the same edits run: equal scores, the highest is taken
     assert gt.choose(tied, current=0.1)["tau"] == 0.03 and gt.choose(tied, current=0.02)["tau"] == 0.02
+
+
+def test_gate_threshold_reads_gaps_from_gated_runs_or_computes_them(tmp_path):
+    """Gaps come from the gated run's report.json; with ``gap_of`` (new weights, no gated runs) they are
+    computed per run folder, and the gated-against-ungated check is then not made (None)."""
+    gt = script("gate_threshold")
+    row = lambda task, key, c: {"task": task, "key": key, "status": "ok", "category": "table",  # noqa: E731
+                                "chamfer_to_intended": c, "family_distance": 0.1}
+    batch = {"runs": str(tmp_path), "settings": {"seed": 0},
+             "dims": {"2d": {"tasks": ["a", "b"], "rows": [row("a", "nogate", 0.01), row("a", "lh", 0.02),
+                                                            row("b", "nogate", 0.03), row("b", "lh", 0.02)]}}}
+    report = tmp_path / "a" / "gated" / "report.json"
+    report.parent.mkdir(parents=True)
+    report.write_text(json.dumps({"safeguards": {"gate": {"gap": 0.25, "runs_second_stage": True}}}))
+    edits, check = gt.batch_edits(batch, "gated", "nogate", "lh")
+    assert [e["task"] for e in edits] == ["a"] and edits[0]["gap"] == 0.25  # b has no gated run: left out
+    assert check == 0.0  # a's gated run has no result.npz to compare
+    seen = []
+    edits, check = gt.batch_edits(batch, "gated", "nogate", "lh",
+                                  gap_of=lambda folder: seen.append(folder.name) or {"a": 0.3, "b": -0.1}[folder.name])
+    assert seen == ["a", "b"] and [e["gap"] for e in edits] == [0.3, -0.1] and check is None
+    assert edits[1]["ungated"]["chamfer_to_intended"] == 0.03 and edits[1]["baseline"]["chamfer_to_intended"] == 0.02
