@@ -191,6 +191,9 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # ... with three times the Large Steps smoothing length of the SecondStage's gradient of J (the bowed stool legs,
     # shelves and outlines of the 24-edit gate study): the default's gate, so only the edits it lets through differ.
     Method("ours_smooth_0.15", "Ours (smoothing length 0.15)", overrides=(("smooth_length", 0.15),)),
+    # ... with the gate at 0.05: the threshold gate_threshold.py chose for the 64 px candidate prior
+    # (results/gate_threshold_prior64.md), whose gaps are smaller than the shipped prior's.
+    Method("ours_gate_0.05", "Ours (gate 0.05)", overrides=(("min_prior_gap", 0.05),)),
     Method("ours_dds_nogate", "Ours (DDS, no gate)", overrides=(("sds_variant", "dds"), ("min_prior_gap", 0.0))
            + _TWO_DRAWS + _RUN_SECOND),
     Method("ours_dds_nolora", "Ours (DDS, no gate, no LoRA)",

@@ -578,6 +578,11 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     ("gate_threshold", "gate_threshold", [], (".md", ".json")),
     _validation_2d("validation_smooth015", "ours_smooth_0.15", "ours_dds_1draw", "lh_only", edits=24),
     ("complex_deform", "complex_deform", [], (".md", ".json")),
+    _validation_2d("validation_prior64", "ours_dds_1draw_nogate", "lh_only", edits=24),
+    ("gate_threshold", "gate_threshold_prior64", ["--name", "gate_threshold_prior64"], (".md", ".json")),    ("bench_deform", "bench_prior64", ["--name", "bench_prior64"], (".md", ".json")),
+    ("synth_plausibility", "synth_plausibility_embedded_prior64",
+     ["--name", "synth_plausibility_embedded_prior64", "--n-reference", "60", "--edits-2d", "12", "--edits-3d", "0",
+      "--methods", "ours_gate_0.05", "lh_only", "arap"], (".md", ".csv", ".json")),
 ]
 
 
