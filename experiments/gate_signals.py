@@ -78,6 +78,9 @@ def gate_setup(folder: Path, baseline: str, model: str | None):
     from apap_mi.config import DeformConfig
     from apap_mi.deform import build_renderers, configured_prior
 
+    if not (folder / "case.json").is_file():
+        raise SystemExit(f"error: no run folder {folder} (its case.json): the batch's runs are not on this machine; "
+                         "run its synth_plausibility.py command first")
     inst = common.load_instance(folder)
     Vh = common.load_result(folder.parent, folder.name, baseline)
     if Vh is None:

@@ -19,6 +19,12 @@ ungated run of the same edit).
         --name validation_gate24 --methods ours_dds_1draw ours_dds_1draw_nogate lh_only
     python experiments/gate_threshold.py --batch experiments/results/validation_gate24.json
 
+For other weights, whose batch has no gated runs, ``--gaps-from-prior`` computes each edit's gap with the
+batch's weights instead (the gate's own error on the L_h only result and the source)::
+
+    python experiments/gate_threshold.py --batch experiments/results/validation_prior64.json --gaps-from-prior \\
+        --name gate_threshold_prior64
+
 Writes ``gate_threshold.{md,json,png}`` into ``--out`` (``--name``).
 """
 
@@ -142,7 +148,8 @@ def run(args):
         edits, runs = edits + found, runs + [batch["runs"]]
         check = None if diff is None or check is None else max(check, diff)
     if not edits:
-        raise SystemExit(f"error: no edit of {', '.join(map(str, args.batch))} has {args.ungated}, {args.baseline} and a gated run ({args.gated})")
+        needs = f"{args.ungated} and {args.baseline}" + ("" if args.gaps_from_prior else f" and a gated run ({args.gated})")
+        raise SystemExit(f"error: no edit of {', '.join(map(str, args.batch))} has {needs}")
     data = {"settings": {"batch": [str(b) for b in args.batch], "runs": runs, "gap_runs": args.gap_runs and str(args.gap_runs),
                          "gaps_from_prior": args.gaps_from_prior,
                          "name": args.name, "gated": args.gated, "ungated": args.ungated,

@@ -641,3 +641,13 @@ def test_gate_threshold_reads_gaps_from_gated_runs_or_computes_them(tmp_path):
                                   gap_of=lambda folder: seen.append(folder.name) or {"a": 0.3, "b": -0.1}[folder.name])
     assert seen == ["a", "b"] and [e["gap"] for e in edits] == [0.3, -0.1] and check is None
     assert edits[1]["ungated"]["chamfer_to_intended"] == 0.03 and edits[1]["baseline"]["chamfer_to_intended"] == 0.02
+
+
+def test_gate_threshold_gaps_from_prior_names_a_missing_run_folder(tmp_path):
+    """--gaps-from-prior on a batch whose runs are not on this machine stops with what to run, not a traceback."""
+    batch = json.loads((common.RESULTS / "validation_prior64.json").read_text())
+    batch["runs"] = str(tmp_path / "runs")
+    path = tmp_path / "batch.json"
+    path.write_text(json.dumps(batch))
+    with pytest.raises(SystemExit, match="no run folder .*synth_plausibility.py"):
+        script("gate_threshold").main(["--batch", str(path), "--gaps-from-prior", "--out", str(tmp_path)])
