@@ -93,12 +93,13 @@ def gate_setup(folder: Path, baseline: str, model: str | None):
 
 
 def gap(V0: np.ndarray, Vh: np.ndarray, renderer, prior, device) -> float:
-    """The gate's gap err(V_h) / err(V_0) - 1, with its own :func:`apap_mi.deform.gate_error` (the same
-    noise for both shapes)."""
+    """The gate's gap err(V_h) / err(V_0) - 1 (:func:`apap_mi.trust.prior_gate`), with its own
+    :func:`apap_mi.deform.gate_error` (the same noise for both shapes)."""
     from apap_mi.deform import gate_error
+    from apap_mi.trust import prior_gate
 
     e0, eh = (gate_error(V, renderer, prior, device) for V in (V0, Vh))
-    return eh / e0 - 1
+    return prior_gate(e0, eh, 0.0).gap
 
 
 def edit_gap(folder: Path, baseline: str, model: str | None) -> float:

@@ -120,13 +120,16 @@ def batch_edits(batch: dict, gated: str, ungated: str, baseline: str,
         report = gap_runs / task / gated / "report.json"
         if not all((task, k) in rows for k in (ungated, baseline)) or (gap_of is None and not report.is_file()):
             continue
-        gate = (json.loads(report.read_text())["safeguards"]["gate"] if gap_of is None
-                else {"gap": gap_of(runs / task), "runs_second_stage": False})
+        if gap_of is None:
+            gate = json.loads(report.read_text())["safeguards"]["gate"]
+            gap, ran = gate["gap"], gate["runs_second_stage"]
+        else:
+            gap, ran = gap_of(runs / task), False  # no gated run to compare with
         edits.append({"task": task, "seed": batch["settings"]["seed"], "category": rows[(task, baseline)]["category"],
-                      "gap": gate["gap"],
+                      "gap": gap,
                       "ungated": {m: rows[(task, ungated)].get(m) for m in keep},
                       "baseline": {m: rows[(task, baseline)].get(m) for m in keep}})
-        if gap_of is None and gate["runs_second_stage"] and (runs / task / gated / "result.npz").is_file():
+        if ran and (runs / task / gated / "result.npz").is_file():
             a, b = (np.load(runs / task / k / "result.npz")["V"] for k in (gated, ungated))
             check = max(check, float(np.abs(a - b).max()))
     return edits, check
