@@ -37,6 +37,10 @@ def parse(argv):
     p.add_argument("--no-shipped", action="store_true", help="leave out the shipped weights")
     p.add_argument("--edits-2d", type=int, default=4, help="validation 2D edits (default 4)")
     p.add_argument("--edits-3d", type=int, default=0, help="validation 3D edits (default 0)")
+    p.add_argument("--method", default="ours", choices=sorted(common.METHODS),
+                   help="the APAP method run beside L_h only (default `ours`: `apap-mi deform` with no flags; "
+                        "`ours_dds_1draw_nogate` shows the SecondStage itself, without the gate)")
+    p.add_argument("--name", default="prior_scaling", help="stem of the written table and figure")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--runs", type=Path, default=common.REPO / "experiments" / "runs")
     p.add_argument("--out", type=Path, default=common.RESULTS)
@@ -73,27 +77,29 @@ def evaluate(args, model: dict) -> dict:
     """synth_plausibility on the validation edits with these weights: per-edit rows of ours and L_h only."""
     from experiments import synth_plausibility
 
-    name = "prior_scaling_" + model["label"].replace(" ", "_")
+    name = f"{args.name}_" + model["label"].replace(" ", "_")
     argv = ["--split", "validation", "--edits-2d", str(args.edits_2d), "--edits-3d", str(args.edits_3d),
-            "--methods", "ours", "lh_only", "--name", name, "--out", str(args.runs / "prior_scaling_tables"),
+            "--methods", args.method, "lh_only", "--name", name, "--out", str(args.runs / "prior_scaling_tables"),
             "--runs", str(args.runs), "--jobs", str(args.jobs)]
     if model["dir"]:
         argv += ["--model", model["dir"]]
     synth_plausibility.main(argv)
     data = json.loads((args.runs / "prior_scaling_tables" / f"{name}.json").read_text())
-    rows = [r for dim in data["dims"].values() for r in dim["rows"] if r["key"] in ("ours", "lh_only") and r.get("status") == "ok"]
+    rows = [r for dim in data["dims"].values() for r in dim["rows"]
+            if r["key"] in (args.method, "lh_only") and r.get("status") == "ok"]
     return {**model, "rows": rows, "weights": data["settings"].get("weights")}
 
 
-def summary(entry: dict) -> dict:
+def summary(entry: dict, method: str = "ours") -> dict:
+    """Means of ``method`` and L_h only over the edits both ran, and the edits on which ``method`` is lower."""
     import numpy as np
 
     by = {(r["task"], r["key"]): r for r in entry["rows"]}
-    tasks = sorted({t for t, _ in by})
+    tasks = sorted({t for t, _ in by if (t, method) in by and (t, "lh_only") in by})
     row = {"label": entry["label"], "step": entry["step"], "heldout_eval": entry["heldout_eval"], "n": len(tasks)}
     for key, _ in METRICS:
-        ours = [by[(t, "ours")][key] for t in tasks if (t, "ours") in by and (t, "lh_only") in by]
-        lh = [by[(t, "lh_only")][key] for t in tasks if (t, "ours") in by and (t, "lh_only") in by]
+        ours = [by[(t, method)][key] for t in tasks]
+        lh = [by[(t, "lh_only")][key] for t in tasks]
         row[f"{key}_ours"] = float(np.mean(ours)) if ours else None
         row[f"{key}_lh"] = float(np.mean(lh)) if lh else None
         row[f"{key}_wins"] = f"{sum(o < h - 1e-6 for o, h in zip(ours, lh))}/{len(ours)}"
@@ -140,8 +146,8 @@ def figure(rows: list[dict], path: Path) -> None:
 def main(argv=None) -> int:
     args = parse(argv)
     entries = [evaluate(args, m) for m in models(args)]
-    rows = [summary(e) for e in entries]
-    stem = args.out / "prior_scaling"
+    rows = [summary(e, args.method) for e in entries]
+    stem = args.out / args.name
     args.out.mkdir(parents=True, exist_ok=True)
     figure(rows, stem.with_suffix(".png"))
     notes = "\n".join([
@@ -149,14 +155,15 @@ def main(argv=None) -> int:
         "weights kept at that step of one run whose cosine learning-rate schedule spans all its steps, so the "
         "early rows are not converged models of that size of compute; 'shipped' is the packaged weights "
         "(3500 steps on its own schedule).",
-        f"- Edits: {args.edits_2d} 2D + {args.edits_3d} 3D APAP-Synth validation edits; APAP is `apap-mi deform` "
-        "with no flags (the embedded preset) but for the weights; L_h only is `--stages first`.",
+        f"- Edits: {args.edits_2d} 2D + {args.edits_3d} 3D APAP-Synth validation edits; APAP is the method "
+        f"`{args.method}` ({common.METHODS[args.method].label}) but for the weights; L_h only is `--stages first`.",
         "- 'APAP better': edits on which APAP's value is lower than L_h only's by more than 1e-6.",
         f"- Machine: {common.machine()['processor']}, {common.machine()['cpus']} CPUs, torch {common.machine()['torch']}.",
     ])
     sections = [("", common.markdown_table(rows, COLUMNS) + f"\n\n![scaling]({stem.name}.png)"), ("Notes", notes)]
     written = common.write_report(stem, "Embedded prior: validation plausibility against training compute", sections,
-                                  {"rows": rows, "entries": entries, "train_dir": str(args.train_dir)})
+                                  {"rows": rows, "entries": entries, "train_dir": str(args.train_dir),
+                                   "method": args.method})
     print(sections[0][1])
     print("[experiments] wrote " + ", ".join(str(p) for p in written + [stem.with_suffix(".png")]))
     return 0
