@@ -655,3 +655,22 @@ def test_gate_threshold_gaps_from_prior_names_a_missing_run_folder(tmp_path):
     path.write_text(json.dumps(batch))
     with pytest.raises(SystemExit, match="no run folder .*synth_plausibility.py"):
         script("gate_threshold").main(["--batch", str(path), "--gaps-from-prior", "--out", str(tmp_path)])
+
+
+def test_prior_scaling_summary_compares_the_chosen_method_on_the_edits_both_ran():
+    """prior_scaling's per-weights row: means and wins of ``--method`` against L_h only, on the edits where both
+    ran (an edit missing either is left out of both means), and a method that did not run gives no edits."""
+    ps = script("prior_scaling")
+    row = lambda task, key, c, f: {"task": task, "key": key, "chamfer_to_intended": c, "family_distance": f}  # noqa: E731
+    entry = {"label": "step 1000", "step": 1000, "heldout_eval": 0.02, "rows": [
+        row("a", "ours_dds_1draw_nogate", 0.01, 0.30), row("a", "lh_only", 0.02, 0.20),
+        row("b", "ours_dds_1draw_nogate", 0.05, 0.10), row("b", "lh_only", 0.02, 0.20),
+        row("c", "ours_dds_1draw_nogate", 0.00, 0.00),  # L_h only missing: not counted
+        row("d", "lh_only", 0.09, 0.90)]}  # the method missing: not counted
+    s = ps.summary(entry, "ours_dds_1draw_nogate")
+    assert s["n"] == 2
+    assert s["chamfer_to_intended_ours"] == pytest.approx(0.03) and s["chamfer_to_intended_lh"] == pytest.approx(0.02)
+    assert s["chamfer_to_intended_wins"] == "1/2" and s["family_distance_wins"] == "1/2"
+    assert ps.summary(entry, "ours")["n"] == 0
+    with pytest.raises(SystemExit):
+        ps.parse(["--train-dir", "x", "--method", "no_such_method"])
