@@ -2,8 +2,8 @@
 
 Each point is one set of prior weights: the EMA weights that ``apap-mi train-prior --keep-every K``
 kept at steps K, 2K, ... of one training run (``TRAIN_DIR/steps/STEP/``), and, for reference, the
-shipped weights. For each, ``synth_plausibility.py`` runs the default APAP edit (``ours``: the embedded
-prior's preset) and L_h only on the same APAP-Synth **validation** edits (seeds 30000 on, never the
+shipped weights. For each, ``synth_plausibility.py`` runs an APAP method (``--method``; by default ``ours``,
+the embedded prior's preset) and L_h only on the same APAP-Synth **validation** edits (seeds 30000 on, never the
 benchmark's), and this script gathers the mean distance to the family and Chamfer distance to the
 intended shape build(θ'), the edits on which APAP beats L_h only, and the held-out denoising loss
 of the training log at that step.
@@ -12,7 +12,13 @@ of the training log at that step.
         --keep-every 1000 --train-per-category 64 --heldout-per-category 6
     python experiments/prior_scaling.py --train-dir experiments/runs/prior_scaling --edits-2d 4
 
-Writes ``prior_scaling.{md,json,png}`` into ``--out``; the runs go to ``--runs`` as the other scripts'.
+The SecondStage itself, without the gate, on the 64 px candidate's kept steps (``results/prior64_scaling``):
+
+    python experiments/prior_scaling.py --train-dir experiments/runs/prior64 --steps 1000 2000 3000 3500 \\
+        --method ours_dds_1draw_nogate --name prior64_scaling --edits-2d 12 --jobs 2
+
+Writes ``NAME.{md,json,png}`` (``--name``, default ``prior_scaling``) into ``--out``; the runs go to ``--runs``
+as the other scripts'. ``--from-json`` rewrites the table of a stored JSON without running anything.
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ METRICS = (("family_distance", "dist. to family ↓"), ("chamfer_to_intended", "
 
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--train-dir", type=Path, required=True, help="an `apap-mi train-prior --keep-every` folder")
+    p.add_argument("--train-dir", type=Path, help="an `apap-mi train-prior --keep-every` folder (needed unless --from-json)")
     p.add_argument("--steps", type=int, nargs="+", help="the kept steps to evaluate (default: all kept)")
     p.add_argument("--no-shipped", action="store_true", help="leave out the shipped weights")
     p.add_argument("--edits-2d", type=int, default=4, help="validation 2D edits (default 4)")
@@ -44,6 +50,7 @@ def parse(argv):
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--runs", type=Path, default=common.REPO / "experiments" / "runs")
     p.add_argument("--out", type=Path, default=common.RESULTS)
+    common.add_from_json_argument(p)
     return p.parse_args(argv)
 
 
@@ -113,7 +120,7 @@ COLUMNS = [Column("label", "weights", "{}"), Column("step", "training steps", "{
                                          Column(f"{key}_wins", "APAP better", "{}"))]
 
 
-def figure(rows: list[dict], path: Path) -> None:
+def figure(rows: list[dict], path: Path, method_label: str = "Ours") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -138,34 +145,49 @@ def figure(rows: list[dict], path: Path) -> None:
         ax.plot([r["step"]], [r["heldout_eval"]], "s", color="tab:green")
     ax.set_xlabel("training steps (batch 32)")
     ax.set_title("held-out denoising loss ↓")
+    fig.suptitle(f"APAP: {method_label}, on validation edits, against the training steps of its prior", fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
 
 
-def main(argv=None) -> int:
-    args = parse(argv)
+def run(args) -> tuple[dict, Path, Path]:
+    """Evaluate every set of weights; (data, stem, figure)."""
+    if args.train_dir is None:
+        raise SystemExit("error: --train-dir is needed (or --from-json)")
     entries = [evaluate(args, m) for m in models(args)]
     rows = [summary(e, args.method) for e in entries]
     stem = args.out / args.name
     args.out.mkdir(parents=True, exist_ok=True)
-    figure(rows, stem.with_suffix(".png"))
+    figure(rows, stem.with_suffix(".png"), common.METHODS[args.method].label)
+    data = {"rows": rows, "entries": entries, "train_dir": str(args.train_dir), "method": args.method,
+            "edits_2d": args.edits_2d, "edits_3d": args.edits_3d, "machine": common.machine()}
+    return data, stem, stem.with_suffix(".png")
+
+
+def sections(data: dict, figure_name: str) -> list[tuple[str, str]]:
+    """The report's table and notes, from the stored data alone (so ``--from-json`` writes the same)."""
+    method, m = data["method"], data["machine"]
     notes = "\n".join([
-        f"- Training run: `{args.train_dir}` (its command in the module docstring); each 'step N' row is the EMA "
+        f"- Training run: `{data['train_dir']}` (its command in the module docstring); each 'step N' row is the EMA "
         "weights kept at that step of one run whose cosine learning-rate schedule spans all its steps, so the "
         "early rows are not converged models of that size of compute; 'shipped' is the packaged weights "
         "(3500 steps on its own schedule).",
-        f"- Edits: {args.edits_2d} 2D + {args.edits_3d} 3D APAP-Synth validation edits; APAP is the method "
-        f"`{args.method}` ({common.METHODS[args.method].label}) but for the weights; L_h only is `--stages first`.",
+        f"- Edits: {data['edits_2d']} 2D + {data['edits_3d']} 3D APAP-Synth validation edits; APAP is the method "
+        f"`{method}` ({common.METHODS[method].label}) but for the weights; L_h only is `--stages first`.",
         "- 'APAP better': edits on which APAP's value is lower than L_h only's by more than 1e-6.",
-        f"- Machine: {common.machine()['processor']}, {common.machine()['cpus']} CPUs, torch {common.machine()['torch']}.",
+        f"- Machine: {m['processor']}, {m['cpus']} CPUs, torch {m['torch']}.",
     ])
-    sections = [("", common.markdown_table(rows, COLUMNS) + f"\n\n![scaling]({stem.name}.png)"), ("Notes", notes)]
-    written = common.write_report(stem, "Embedded prior: validation plausibility against training compute", sections,
-                                  {"rows": rows, "entries": entries, "train_dir": str(args.train_dir),
-                                   "method": args.method})
-    print(sections[0][1])
-    print("[experiments] wrote " + ", ".join(str(p) for p in written + [stem.with_suffix(".png")]))
+    return [("", common.markdown_table(data["rows"], COLUMNS) + f"\n\n![scaling]({figure_name})"), ("Notes", notes)]
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    data, stem, figure_path = common.stored_or_run(args, run)
+    parts = sections(data, stem.name + ".png")
+    written = common.write_report(stem, "Embedded prior: validation plausibility against training compute", parts, data)
+    print(parts[0][1])
+    common.print_written(written, figure_path, args.from_json)
     return 0
 
 
