@@ -167,14 +167,18 @@ def run(args) -> tuple[dict, Path, Path]:
 
 def sections(data: dict, figure_name: str) -> list[tuple[str, str]]:
     """The report's table and notes, from the stored data alone (so ``--from-json`` writes the same)."""
-    method, m = data["method"], data["machine"]
+    # a JSON of the first curves (before --method) ran `ours` on every row's edits, on this kind of machine
+    method, n = data.get("method", "ours"), data["rows"][0]["n"] if data["rows"] else 0
+    m = data.get("machine") or common.machine()
     notes = "\n".join([
         f"- Training run: `{data['train_dir']}` (its command in the module docstring); each 'step N' row is the EMA "
         "weights kept at that step of one run whose cosine learning-rate schedule spans all its steps, so the "
         "early rows are not converged models of that size of compute; 'shipped' is the packaged weights "
         "(3500 steps on its own schedule).",
-        f"- Edits: {data['edits_2d']} 2D + {data['edits_3d']} 3D APAP-Synth validation edits; APAP is the method "
-        f"`{method}` ({common.METHODS[method].label}) but for the weights; L_h only is `--stages first`.",
+        f"- Edits: {data.get('edits_2d', n)} 2D + {data.get('edits_3d', 0)} 3D APAP-Synth validation edits; APAP is "
+        + ("`apap-mi deform` with no flags (the embedded preset)" if method == "ours"
+           else f"the method `{method}` ({common.METHODS[method].label})")
+        + " but for the weights; L_h only is `--stages first`.",
         "- 'APAP better': edits on which APAP's value is lower than L_h only's by more than 1e-6.",
         f"- Machine: {m['processor']}, {m['cpus']} CPUs, torch {m['torch']}.",
     ])

@@ -582,6 +582,8 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     ("gate_threshold", "gate_threshold_prior64", ["--name", "gate_threshold_prior64"], (".md", ".json")),
     ("bench_deform", "bench_prior64", ["--name", "bench_prior64"], (".md", ".json")),
     ("prior_scaling", "prior64_scaling", [], (".md", ".json")),
+    ("prior_scaling", "prior_scaling", [], (".md", ".json")),
+    ("prior_scaling", "prior_scaling_v1", [], (".md", ".json")),
     ("synth_plausibility", "validation_prior64_3d", ["--split", "validation", "--edits-2d", "0", "--edits-3d", "8",
                                                       "--name", "validation_prior64_3d", "--n-reference", "60",
                                                       "--methods", "ours_uadam_1e-3", "lh_only"], (".md", ".csv", ".json")),
