@@ -167,9 +167,8 @@ def run(args) -> tuple[dict, Path, Path]:
 
 def sections(data: dict, figure_name: str) -> list[tuple[str, str]]:
     """The report's table and notes, from the stored data alone (so ``--from-json`` writes the same)."""
-    # a JSON of the first curves (before --method) ran `ours` on every row's edits, on this kind of machine
-    method, n = data.get("method", "ours"), data["rows"][0]["n"] if data["rows"] else 0
-    m = data.get("machine") or common.machine()
+    # a JSON of the first curves (before --method) ran `ours` on every row's edits
+    method, n, m = data.get("method", "ours"), data["rows"][0]["n"] if data["rows"] else 0, data["machine"]
     notes = "\n".join([
         f"- Training run: `{data['train_dir']}` (its command in the module docstring); each 'step N' row is the EMA "
         "weights kept at that step of one run whose cosine learning-rate schedule spans all its steps, so the "
