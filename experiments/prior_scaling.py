@@ -17,6 +17,15 @@ The SecondStage itself, without the gate, on the 64 px candidate's kept steps (`
     python experiments/prior_scaling.py --train-dir experiments/runs/prior64 --steps 1000 2000 3000 3500 \\
         --method ours_dds_1draw_nogate --name prior64_scaling --edits-2d 12 --jobs 2
 
+A wider 64 px model (UNet widths 16,32,96,192, 5.8 M parameters) on the same renders and schedule, at its step 2000
+(``results/prior64w_scaling``):
+
+    apap-mi train-prior --out experiments/runs/prior64w --steps 3500 --checkpoint-every 500 --keep-every 500 \\
+        --train-per-category 64 --heldout-per-category 6 --image-size 64 --channels 16,32,96,192 --threads 2 \\
+        --data experiments/runs/prior64/data_train.npz --heldout-data experiments/runs/prior64/data_heldout.npz
+    python experiments/prior_scaling.py --train-dir experiments/runs/prior64w --steps 2000 --no-shipped \\
+        --method ours_dds_1draw_nogate --name prior64w_scaling --edits-2d 12 --jobs 2
+
 Writes ``NAME.{md,json,png}`` (``--name``, default ``prior_scaling``) into ``--out``; the runs go to ``--runs``
 as the other scripts'. ``--from-json`` rewrites the table of a stored JSON without running anything.
 """
