@@ -583,6 +583,7 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     ("bench_deform", "bench_prior64", ["--name", "bench_prior64"], (".md", ".json")),
     ("prior_scaling", "prior64_scaling", [], (".md", ".json")),
     ("prior_scaling", "prior64w_scaling", [], (".md", ".json")),
+    _validation_2d("validation_prior64w", "ours_dds_1draw_nogate", "lh_only", edits=24),
     ("prior_scaling", "prior_scaling", [], (".md", ".json")),
     ("prior_scaling", "prior_scaling_v1", [], (".md", ".json")),
     ("synth_plausibility", "validation_prior64_3d", ["--split", "validation", "--edits-2d", "0", "--edits-3d", "8",
