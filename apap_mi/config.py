@@ -92,6 +92,12 @@ class DeformConfig:
     """(t, eps) draws averaged per SDS gradient; None -> from the preset (1, the paper's, unless the
     prior's preset says otherwise). K draws have 1/K of one draw's variance; the embedded prior
     evaluates them in one batched call."""
+    sds_denoise_steps: int | None = None
+    """k: the SDS (or DDS) gradient scores the render against the prior's k-step deterministic DDIM denoising
+    of x_t instead of its one-step prediction: w(t) sqrt(a_t / (1 - a_t)) (x_0 - x0_hat_k), which for k = 1 is
+    Eqn. 6 exactly (``apap_mi.prior.base.implied_noise``). A larger k gives a cleaner image of what the prior
+    would make of the render (as SDEdit's targets), at k denoiser calls per iteration; the embedded prior
+    only. None -> from the preset (1, the paper's)."""
     sds_variant: str | None = None
     """Score distillation of the SecondStage: 'sds' (the paper's, Eqn. 6: w(t) (eps_hat(x_t) - eps)) or 'dds'
     (the delta denoising score, Hertz et al. 2023: the source mesh is rendered from the same view over the
@@ -222,7 +228,8 @@ class DeformConfig:
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ConfigError(f"{flag_name(name)} must be 0 or more, got {value}")
-        for name in ("resolution", "picture_resolution", "spp", "torch_threads", "sds_draws"):
+        for name in ("resolution", "picture_resolution", "spp", "torch_threads", "sds_draws",
+                     "sds_denoise_steps"):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ConfigError(f"{flag_name(name)} must be at least 1, got {value}")

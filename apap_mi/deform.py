@@ -532,6 +532,11 @@ def configured_prior(config: DeformConfig, prior=None):
             raise DeformError(f"prior {prior.name!r} draws one (t, eps) per SDS gradient; --sds-draws "
                               f"{config.sds_draws} needs the embedded prior (--prior tiny)")
         sds = dataclasses.replace(sds, draws=config.sds_draws)
+    if config.sds_denoise_steps is not None and config.sds_denoise_steps != sds.denoise_steps:
+        if config.sds_denoise_steps > 1 and not prior.supports_denoise_steps:
+            raise DeformError(f"prior {prior.name!r} scores a render against its one-step prediction only; "
+                              f"--sds-denoise-steps {config.sds_denoise_steps} needs the embedded prior (--prior tiny)")
+        sds = dataclasses.replace(sds, denoise_steps=config.sds_denoise_steps)
     if sds != prior.sds:
         prior = copy.copy(prior)
         prior.sds = sds

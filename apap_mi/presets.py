@@ -69,6 +69,9 @@ class Preset:
     (the paper: 0, no schedule: uniform t)."""
     sds_draws: int = 1
     """(t, eps) draws averaged per SDS gradient (the paper: 1)."""
+    sds_denoise_steps: int = 1
+    """k: DDIM steps of the prior's denoising that the SDS gradient scores a render against (the paper: 1, the
+    one-step prediction of Eqn. 6; ``apap_mi.prior.base.SDSConfig.denoise_steps``)."""
     sds_variant: str = "sds"
     """Score distillation of the SecondStage (one of ``apap_mi.options.SDS_VARIANTS``; the paper: 'sds')."""
     smooth_length: float = 0.0

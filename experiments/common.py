@@ -183,6 +183,10 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # afresh for other weights from what the SecondStage did (gate_signals.py gives the gaps).
     Method("ours_dds_1draw_nogate", "Ours (DDS, 1 draw, no gate)",
            overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0),) + _RUN_SECOND),
+    # ... with DDS scored against the prior's 3-step DDIM denoising instead of its one-step prediction (a cleaner
+    # target image than one noise prediction: the bowed thin parts and the slant the one-step runs leave).
+    Method("ours_dds_k3_nogate", "Ours (DDS, 3-step denoising, no gate)",
+           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("sds_denoise_steps", 3)) + _RUN_SECOND),
     # ... with the instance LoRA on the ResNet blocks' convolutions too, not only on the attention projections
     # (the embedded prior's only attention works at 6 x 6 pixels, too coarse to learn an instance's thin parts).
     Method("ours_dds_1draw_nogate_res", "Ours (DDS, 1 draw, no gate, LoRA + resnets)",

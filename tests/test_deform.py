@@ -178,6 +178,13 @@ def test_cli_sds_variant_as_a_user_types_it(tmp_path):
     assert np.array_equal(traced, eager)
     r = subprocess.run(base + ["--sds-variant", "ism", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert r.returncode != 0 and "sds" in r.stderr and "dds" in r.stderr and "Traceback" not in r.stderr
+    # --sds-denoise-steps: DDS against the prior's 2-step denoising, recorded; 0 is refused with one line
+    r = subprocess.run(base + ["--sds-variant", "dds", "--sds-denoise-steps", "2", "--out", str(tmp_path / "k2")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "k2" / "report.json").read_text())["config"]["sds_denoise_steps"] == 2
+    r = subprocess.run(base + ["--sds-denoise-steps", "0", "--out", str(tmp_path / "k0")], capture_output=True, text=True)
+    assert r.returncode != 0 and "--sds-denoise-steps must be at least 1" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_the_second_stage_alone_runs_in_the_priors_fixed_weights_block(inputs):
@@ -272,6 +279,19 @@ def test_dds_needs_a_prior_that_takes_a_reference():
     with pytest.raises(DeformError, match="--sds-variant dds"):
         deform(m, e, DeformConfig(sds_variant="dds", sds_draws=1, iters_first=1, iters_second=1, lora=False, resolution=16),
                prior=NoReference(), progress=False)
+
+
+def test_denoise_steps_need_a_prior_that_takes_them():
+    """--sds-denoise-steps k > 1 with a prior that scores against its one-step prediction only (the SD prior) is
+    refused before any work, naming the flag; k = 1 is the paper's SDS and runs with any prior."""
+    from apap_mi.prior.base import NoPrior
+
+    m = grid_mesh(4)
+    e = Edit([20], m.V[[20]] + [0.0, 0.05, 0.0], [0], m.V[[0]])
+    cfg = dict(iters_first=1, iters_second=1, lora=False, resolution=16, min_prior_gap=0.0)
+    with pytest.raises(DeformError, match="--sds-denoise-steps 3"):
+        deform(m, e, DeformConfig(sds_denoise_steps=3, **cfg), prior=NoPrior(), progress=False)
+    deform(m, e, DeformConfig(sds_denoise_steps=1, **cfg), prior=NoPrior(), progress=False)
 
 
 @pytest.mark.parametrize("stages, lr, lr_second, expected", [

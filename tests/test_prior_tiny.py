@@ -3,6 +3,7 @@ resume, the train-prior command, and the weights shipped with the package."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -191,6 +192,63 @@ def test_dds_gradient_is_the_difference_of_the_two_sds_gradients_and_zero_at_its
     assert float(dds.var(dim=0).mean()) < 0.05 * float(plain.var(dim=0).mean())
     with pytest.raises(ValueError, match="reference must have"):
         prior.sds_loss(images, reference=reference[..., :4])
+
+
+def test_implied_noise_of_the_one_step_prediction_is_the_prediction_itself():
+    """k = 1 of ``SDSConfig.denoise_steps`` is Eqn. 6: the noise implied by x0_hat = (x_t - sqrt(1 - a) eps_hat)
+    / sqrt(a) is eps_hat, so w(t)(implied - eps) is the SDS gradient; another x0_hat implies another noise."""
+    from apap_mi.prior.base import implied_noise
+
+    g = torch.Generator().manual_seed(0)
+    x_t, eps_hat = torch.randn(2, 3, 8, 8, generator=g), torch.randn(2, 3, 8, 8, generator=g)
+    a = torch.tensor([0.3, 0.9])
+    x0_hat = (x_t - (1 - a).view(-1, 1, 1, 1).sqrt() * eps_hat) / a.view(-1, 1, 1, 1).sqrt()
+    torch.testing.assert_close(implied_noise(x_t, x0_hat, a), eps_hat, rtol=1e-5, atol=1e-5)
+    assert (implied_noise(x_t, x0_hat + 0.1, a) - eps_hat).abs().min() > 0.01
+
+
+def test_denoise_steps_score_the_render_against_the_ddim_chain_of_diffusers():
+    """``sds.denoise_steps`` = 2 at t = T/2: the gradient is w(t)(implied - eps) for the x0_hat that diffusers'
+    DDIMScheduler reaches from x_t in two guided steps (t -> T/4 -> its pred_original_sample), an independent
+    reference for the chain; it differs from the one-step gradient of the same draw (negative control). With
+    DDS the reference is still a fixed point: an image scored against itself gets exactly zero."""
+    from diffusers import DDIMScheduler
+
+    cfg = tiny_config()
+    T = cfg.num_train_timesteps
+    assert T % 4 == 0
+    sds = SDSConfig(t_min=0.5, t_max=0.5, guidance_scale=2.5, grad_clip=1e9, denoise_steps=2)
+    prior = TinyPrior.from_config(cfg, seed=3, category="mug", sds=sds)
+    images = torch.rand(1, 3, 8, 8, generator=torch.Generator().manual_seed(1))
+
+    def grad(p, ref=None):
+        x = images.clone().requires_grad_(True)
+        p.sds_loss(x, generator=torch.Generator().manual_seed(5), reference=ref).backward()
+        return x.grad
+
+    g = torch.Generator().manual_seed(5)
+    t = int(torch.randint(T // 2, T // 2 + 1, (1,), generator=g))
+    eps = torch.randn((1, 3, 8, 8), generator=g)
+    ab = prior.scheduler.alphas_cumprod
+    x_t = ab[t].sqrt() * (images * 2 - 1) + (1 - ab[t]).sqrt() * eps
+    ddim = DDIMScheduler(num_train_timesteps=T, beta_schedule=cfg.beta_schedule, clip_sample=False)
+    ddim.set_timesteps(4)
+    assert t == T // 2 and T // 2 - ddim.config.num_train_timesteps // 4 == T // 4
+
+    def guided(x, step):
+        with torch.no_grad():
+            e_c = prior.unet(x, torch.tensor([step]), class_labels=torch.tensor([1])).sample
+            e_u = prior.unet(x, torch.tensor([step]), class_labels=torch.tensor([2])).sample
+        return guided_noise(e_c, e_u, 2.5)
+
+    x_mid = ddim.step(guided(x_t, t), t, x_t).prev_sample
+    x0_hat = ddim.step(guided(x_mid, T // 4), T // 4, x_mid).pred_original_sample
+    implied = (x_t - ab[t].sqrt() * x0_hat) / (1 - ab[t]).sqrt()
+    expected = (1 - ab[t]) * (implied - eps) * 2 / images.numel()
+    torch.testing.assert_close(grad(prior), expected, rtol=1e-4, atol=1e-7)
+    one_step = TinyPrior.from_config(cfg, seed=3, category="mug", sds=dataclasses.replace(sds, denoise_steps=1))
+    assert (grad(one_step) - grad(prior)).abs().max() > 1e-3 * expected.abs().max()
+    assert grad(prior, images).abs().max() == 0
 
 
 def test_sds_gradient_reaches_a_larger_render_through_the_resize():

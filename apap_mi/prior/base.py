@@ -34,6 +34,12 @@ class SDSConfig:
     """Upper end of the timestep range at the end of the SecondStage: t_max falls linearly from ``t_max``
     to it over the stage (a decreasing schedule, as in DreamTime, Huang et al. 2023: coarse structure
     first, detail last); None -> ``t_max`` throughout (the paper's uniform sampling)."""
+    denoise_steps: int = 1
+    """k: deterministic DDIM steps (eta 0) from x_t down to x_0 whose result replaces the one-step
+    prediction in the gradient (:func:`implied_noise`). 1 is the paper's SDS exactly: the implied noise of one
+    step is eps_hat itself. k > 1 scores the render against the prior's k-step denoising of it, a cleaner
+    estimate of the image the prior would make of it, at k denoiser calls per gradient (as the multi-step
+    targets of SDEdit, Meng et al. 2022, and DreamGaussian's refinement stage, Tang et al. 2024)."""
 
 
 def timestep_range(cfg: SDSConfig, progress: float = 0.0) -> tuple[float, float]:
@@ -57,6 +63,23 @@ def sample_timestep(num_train_timesteps: int, cfg: SDSConfig, generator: torch.G
 def guided_noise(eps_cond: torch.Tensor, eps_uncond: torch.Tensor, scale: float) -> torch.Tensor:
     """Official APAP form of classifier-free guidance: eps_c + s (eps_c - eps_u)."""
     return eps_cond + scale * (eps_cond - eps_uncond)
+
+
+def ddim_timesteps(t: torch.Tensor, steps: int) -> list[torch.Tensor]:
+    """The timesteps of a k-step DDIM descent from t to 0: t (k - j) // k for j = 0 .. k-1, per entry of
+    the (B,) integer tensor ``t`` (the last step goes from t // k to x_0)."""
+    return [(t * (steps - j)) // steps for j in range(steps)]
+
+
+def implied_noise(x_t: torch.Tensor, x0_hat: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+    """The noise that takes x0_hat to x_t at alpha_bar: (x_t - sqrt(alpha_bar) x0_hat) / sqrt(1 - alpha_bar).
+
+    Put in the place of eps_hat in :func:`sds_gradient`, w(t) (implied - eps) = w(t) sqrt(alpha_bar / (1 - alpha_bar))
+    (x_0 - x0_hat): the pull of the render x_0 towards x0_hat. For the one-step prediction x0_hat =
+    (x_t - sqrt(1 - alpha_bar) eps_hat) / sqrt(alpha_bar) it is eps_hat itself, so SDS and DDS are the case k = 1
+    of a k-step denoising x0_hat (``SDSConfig.denoise_steps``)."""
+    a = alpha_bar.view(-1, 1, 1, 1)
+    return (x_t - a.sqrt() * x0_hat) / (1.0 - a).sqrt()
 
 
 def sds_gradient(eps_hat: torch.Tensor, eps: torch.Tensor, alpha_bar_t: torch.Tensor, clip: float) -> torch.Tensor:
@@ -106,6 +129,8 @@ class Prior(abc.ABC):
     """Whether :meth:`sds_loss` honours ``sds.draws`` > 1 (the embedded prior does, in one batched call)."""
     supports_reference: bool = False
     """Whether :meth:`sds_loss` takes a ``reference`` (the delta denoising score, :func:`dds_gradient`)."""
+    supports_denoise_steps: bool = False
+    """Whether :meth:`sds_loss` honours ``sds.denoise_steps`` > 1 (the k-step denoising, :func:`implied_noise`)."""
 
     @property
     def knows_object(self) -> bool:

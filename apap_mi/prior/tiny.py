@@ -33,7 +33,9 @@ from apap_mi.prior.base import (
     Prior,
     SDSConfig,
     dds_gradient,
+    ddim_timesteps,
     guided_noise,
+    implied_noise,
     sample_timestep,
     sds_gradient,
     sds_surrogate,
@@ -139,6 +141,8 @@ class TinyPrior(Prior):
     batched_draws = True
 
     supports_reference = True
+
+    supports_denoise_steps = True
 
     def __init__(
         self,
@@ -269,7 +273,8 @@ class TinyPrior(Prior):
         batched UNet call (random draws in this order: the K timesteps, then the noise of all draws).
         With ``reference`` (images of the same shape), the same draws noise it too and grad is the delta
         denoising score w(t) (eps_hat(x_t) - eps_hat(x_t^ref)) (:func:`apap_mi.prior.base.dds_gradient`),
-        with both predictions in the same batched call.
+        with both predictions in the same batched call. With ``sds.denoise_steps`` = k > 1, eps_hat is the
+        noise implied by a k-step DDIM denoising of x_t (:meth:`denoised_noise`), for both images.
         """
         x0 = to_model_space(images.to(self.device, torch.float32), self.image_size)
         if reference is not None and reference.shape != images.shape:
@@ -282,15 +287,36 @@ class TinyPrior(Prior):
         with torch.no_grad():
             x_t = add_noise(x0.detach().repeat(K, 1, 1, 1), eps, alpha_bar)
             if reference is None:
-                eps_hat = self._guided(x_t, t)
+                eps_hat = self.denoised_noise(x_t, t)
                 grad = sds_gradient(eps_hat, eps, alpha_bar.view(-1, 1, 1, 1), self.sds.grad_clip)
             else:
                 x0_ref = to_model_space(reference.to(self.device, torch.float32), self.image_size)
                 x_t_ref = add_noise(x0_ref.repeat(K, 1, 1, 1), eps, alpha_bar)
-                eps_hat, eps_hat_ref = self._guided(torch.cat([x_t, x_t_ref]), torch.cat([t, t])).chunk(2)
+                eps_hat, eps_hat_ref = self.denoised_noise(torch.cat([x_t, x_t_ref]), torch.cat([t, t])).chunk(2)
                 grad = dds_gradient(eps_hat, eps_hat_ref, alpha_bar.view(-1, 1, 1, 1), self.sds.grad_clip)
             grad = grad.view(K, *x0.shape).mean(dim=0)
         return sds_surrogate(x0, grad)
+
+    def denoised_noise(self, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The guided noise prediction of x_t at timesteps t (B,) that the gradient uses: with
+        ``sds.denoise_steps`` = 1 the network's own (:meth:`_guided`); with k > 1 the noise implied by k
+        deterministic DDIM steps from x_t to x0_hat (:func:`apap_mi.prior.base.implied_noise`), each guided as
+        SDS, at the timesteps :func:`apap_mi.prior.base.ddim_timesteps`."""
+        k = self.sds.denoise_steps
+        if k < 1:
+            raise ValueError(f"sds.denoise_steps must be at least 1, got {k}")
+        if k == 1:
+            return self._guided(x_t, t)
+        x = x_t
+        steps = ddim_timesteps(t, k)
+        for j, tj in enumerate(steps):
+            a = self.alphas_cumprod[tj].view(-1, 1, 1, 1)
+            e = self._guided(x, tj)
+            x0_hat = (x - (1.0 - a).sqrt() * e) / a.sqrt()
+            if j + 1 < k:
+                a_next = self.alphas_cumprod[steps[j + 1]].view(-1, 1, 1, 1)
+                x = a_next.sqrt() * x0_hat + (1.0 - a_next).sqrt() * e
+        return implied_noise(x_t, x0_hat, self.alphas_cumprod[t])
 
     def _guided(self, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """The guided noise prediction of SDS (CFG with the category; the null class alone without one)."""
