@@ -79,6 +79,10 @@ class Method:
     """Row name in tables and figures."""
     arap: bool = False
     """libigl ARAP (the paper's baseline) instead of Alg. 1."""
+    oracle: bool = False
+    """Alg. 1 with the SecondStage's prior replaced by a pull towards renders of the intended shape build(θ')
+    (:class:`experiments.oracle.IntendedImagePrior`): a ceiling of what the SecondStage could reach with a
+    prior whose images were right, not a method (2D APAP-Synth edits only)."""
     overrides: tuple[tuple[str, object], ...] = ()
     """DeformConfig fields set for this method (the ablation switch)."""
 
@@ -187,6 +191,10 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # target image than one noise prediction: the bowed thin parts and the slant the one-step runs leave).
     Method("ours_dds_k3_nogate", "Ours (DDS, 3-step denoising, no gate)",
            overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("sds_denoise_steps", 3)) + _RUN_SECOND),
+    # The ceiling of the 2D SecondStage: the default's update rule, schedule and renders, with a prior that knows the
+    # answer (experiments/oracle.py), at the embedded prior's working size; no LoRA, no gate (neither applies).
+    Method("oracle_intended", "Ceiling (prior = renders of build(θ'))", oracle=True,
+           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False))),
     # ... with the instance LoRA on the ResNet blocks' convolutions too, not only on the attention projections
     # (the embedded prior's only attention works at 6 x 6 pixels, too coarse to learn an instance's thin parts).
     Method("ours_dds_1draw_nogate_res", "Ours (DDS, 1 draw, no gate, LoRA + resnets)",
@@ -659,12 +667,13 @@ def _run_deform(inst: Instance, method: Method, settings: RunSettings, out: Path
     from apap_mi.fileio import is_complete
 
     resume = (out / "state.pt").is_file() and not is_complete(out)
+    prior = oracle_prior(inst, config, settings) if method.oracle else None
     try:
-        result = deform(inst.source, inst.edit, config, out_dir=out, resume=resume, progress=progress)
+        result = deform(inst.source, inst.edit, config, out_dir=out, resume=resume, progress=progress, prior=prior)
     except DeformError:
         if not resume:
             raise
-        result = deform(inst.source, inst.edit, config, out_dir=out, resume=False, progress=progress)
+        result = deform(inst.source, inst.edit, config, out_dir=out, resume=False, progress=progress, prior=prior)
     if config.lora and (out / "lora").is_dir() and not lora_cache.is_dir():
         shutil.copytree(out / "lora", lora_cache)
     report = json.loads((out / "report.json").read_text())
@@ -672,6 +681,23 @@ def _run_deform(inst: Instance, method: Method, settings: RunSettings, out: Path
             "final_L_h": result.history["L_h"][-1] if result.history["L_h"] else None,
             "lora": (report.get("lora") or {}).get("status")}
     return result.mesh.V, info
+
+
+def oracle_prior(inst: Instance, config, settings: RunSettings):
+    """The :class:`experiments.oracle.IntendedImagePrior` of an edit: renders of its intended shape with the
+    SecondStage's settings (rig, look, spp, and the resolution the embedded prior of ``settings`` gets), scored
+    at that prior's working size."""
+    from apap_mi.prior.tiny import default_weights_dir, read_config
+    from apap_mi.render import Renderer
+    from experiments.oracle import IntendedImagePrior
+
+    if inst.target is None or inst.dim != "2d":
+        raise ValueError(f"{inst.id}: the ceiling needs a 2D edit with a known intended shape")
+    size = read_config(Path(settings.model) if settings.model else default_weights_dir()).image_size
+    r = config.resolved(inst.source, inst.edit)
+    renderer = Renderer(inst.target, views=r.rig, resolution=r.resolution or 2 * size, spp=r.spp, look=r.look,
+                        variant=r.variant)
+    return IntendedImagePrior(renderer, image_size=size, device=r.device)
 
 
 def _run_method(inst: Instance, method: Method, settings: RunSettings, out: Path, progress: bool) -> dict:
