@@ -24,8 +24,9 @@ from __future__ import annotations
 from dataclasses import MISSING, dataclass, fields
 
 DIMS = ("2d", "3d")
-RIGS = ("2d", "3d")
-"""Camera rigs (``apap_mi.render.cameras.RIGS``): one front camera at distance 1, or four at 1.5."""
+RIGS = ("2d", "2d_far", "3d")
+"""Camera rigs (``apap_mi.render.cameras.RIGS``): one front camera at distance 1 (or at 1.5, with room
+around a 2D mesh), or four at 1.5."""
 LORA_BACKGROUNDS = ("random", "white")
 """Backgrounds of the LoRA training images: a random colour per image and step, or white."""
 LORA_SCOPES = ("attention", "attention+resnets")

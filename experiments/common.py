@@ -191,6 +191,10 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # target image than one noise prediction: the bowed thin parts and the slant the one-step runs leave).
     Method("ours_dds_k3_nogate", "Ours (DDS, 3-step denoising, no gate)",
            overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("sds_denoise_steps", 3)) + _RUN_SECOND),
+    # ... seen from the 2D camera at distance 1.5 instead of 1 (rig 2d_far): the object fills the middle two thirds of
+    # the frame, so the parts an edit moves past the unit square (a wider mug, a taller table's top) stay in view.
+    Method("ours_dds_1draw_nogate_far", "Ours (DDS, 1 draw, no gate, camera at 1.5)",
+           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("rig", "2d_far")) + _RUN_SECOND),
     # The ceiling of the 2D SecondStage: the default's update rule, schedule and renders, with a prior that knows the
     # answer (experiments/oracle.py), at the embedded prior's working size; no LoRA, no gate (neither applies).
     Method("oracle_intended", "Ceiling (prior = renders of build(θ'))", oracle=True,

@@ -51,6 +51,7 @@ def parse(argv):
     p.add_argument("--draws", type=int, default=4, help="noises per background and t (default 4)")
     p.add_argument("--lora", action="store_true", help="load the instance LoRA of the batch's runs where there is one")
     p.add_argument("--model", type=Path, help="embedded prior weights (default: shipped)")
+    p.add_argument("--rig", help="camera rig of the renders (default: the 2D preset's)")
     p.add_argument("--name", default="prior_images")
     p.add_argument("--runs", type=Path, default=common.RUNS)
     p.add_argument("--out", type=Path, default=common.RESULTS)
@@ -98,6 +99,8 @@ def denoised(prior, x0, t: int, steps: int, generator):
 
 
 def run(args):
+    import dataclasses
+
     import torch
 
     from apap_mi.prior.tiny import TinyPrior, to_model_space
@@ -119,6 +122,8 @@ def run(args):
         if adapted:
             prior.load_adapter(lora, object_name=inst.category)
         config = settings.deform_config(common.METHODS["ours"], inst.object_name).resolved(inst.source, inst.edit, prior)
+        if args.rig:
+            config = dataclasses.replace(config, rig=args.rig)
         size = prior.image_size
         g = torch.Generator().manual_seed(0)
         colours = torch.rand(args.backgrounds, 3, generator=g)
@@ -154,7 +159,7 @@ def run(args):
         panels.append(torch.stack(shown))
     data = {"machine": common.machine(), "settings": settings.describe(), "split": args.split, "ts": args.ts,
             "ddim_steps": args.ddim_steps, "backgrounds": args.backgrounds, "draws": args.draws,
-            "lora": args.lora, "rows": rows}
+            "lora": args.lora, "rig": args.rig, "rows": rows}
     stem = common.output_stem(args.out, args.name, False)
     figure = figure_of(panels, [r["task"] for r in rows], args.ts, stem.parent / (stem.name + ".png"))
     return data, stem, figure
@@ -204,7 +209,8 @@ def table(data: dict, figure: Path | None) -> list[tuple[str, str]]:
     notes = (f"- {len(data['rows'])} APAP-Synth {data['split']} 2D edits; SDEdit from the L_h only result with "
              f"{data['ddim_steps']} guided DDIM steps, {data['backgrounds']} background colours x {data['draws']} noises "
              f"per t; prior `tiny` (weights {data['settings'].get('weights')}), "
-             + ("instance LoRA of the runs where present" if data["lora"] else "no instance LoRA") + ".\n"
+             + ("instance LoRA of the runs where present" if data["lora"] else "no instance LoRA")
+             + (f"; rig `{data['rig']}`" if data.get("rig") else "") + ".\n"
              f"- along: fraction of the way from the L_h render to the intended render that the prior's mean change "
              f"covers (the ceiling: 1); back: the same for the prior's image of the answer, towards the L_h render "
              f"(the control: what denoising alone moves); cos: the share of the change along the way (the ceiling: 1).\n"

@@ -23,6 +23,9 @@ UP = (0.0, 1.0, 0.0)
 RIGS: dict[str, tuple[tuple[float, float, float], ...]] = {
     # one camera in front of the plane z = 0
     "2d": ((0.0, 0.0, 1.0),),
+    # the same camera at 1.5: a normalised 2D mesh fills the middle two thirds, so an edit that makes it
+    # wider or taller than the unit square stays in view (at distance 1 it touches the frame on two sides)
+    "2d_far": ((0.0, 0.0, 1.5),),
     # front, right, left, back at radius 1.5 (the order of the official code's camera list)
     "3d": ((0.0, 0.0, 1.5), (1.5, 0.0, 0.0), (-1.5, 0.0, 0.0), (0.0, 0.0, -1.5)),
 }
