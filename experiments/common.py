@@ -83,6 +83,8 @@ class Method:
     """Alg. 1 with the SecondStage's prior replaced by a pull towards renders of the intended shape build(θ')
     (:class:`experiments.oracle.IntendedImagePrior`): a ceiling of what the SecondStage could reach with a
     prior whose images were right, not a method (2D APAP-Synth edits only)."""
+    oracle_size: int | None = None
+    """The working size (px) at which the ceiling compares the renders; None: the embedded prior's."""
     overrides: tuple[tuple[str, object], ...] = ()
     """DeformConfig fields set for this method (the ablation switch)."""
 
@@ -198,6 +200,9 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # The ceiling of the 2D SecondStage: the default's update rule, schedule and renders, with a prior that knows the
     # answer (experiments/oracle.py), at the embedded prior's working size; no LoRA, no gate (neither applies).
     Method("oracle_intended", "Ceiling (prior = renders of build(θ'))", oracle=True,
+           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False))),
+    # ... comparing at 16 px instead of 48: a prior that would know only the coarse shape, but know it right.
+    Method("oracle_intended_16", "Ceiling at 16 px", oracle=True, oracle_size=16,
            overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False))),
     # ... with the instance LoRA on the ResNet blocks' convolutions too, not only on the attention projections
     # (the embedded prior's only attention works at 6 x 6 pixels, too coarse to learn an instance's thin parts).
@@ -671,7 +676,7 @@ def _run_deform(inst: Instance, method: Method, settings: RunSettings, out: Path
     from apap_mi.fileio import is_complete
 
     resume = (out / "state.pt").is_file() and not is_complete(out)
-    prior = oracle_prior(inst, config, settings) if method.oracle else None
+    prior = oracle_prior(inst, config, settings, method.oracle_size) if method.oracle else None
     try:
         result = deform(inst.source, inst.edit, config, out_dir=out, resume=resume, progress=progress, prior=prior)
     except DeformError:
@@ -687,18 +692,19 @@ def _run_deform(inst: Instance, method: Method, settings: RunSettings, out: Path
     return result.mesh.V, info
 
 
-def oracle_prior(inst: Instance, config, settings: RunSettings):
+def oracle_prior(inst: Instance, config, settings: RunSettings, size: int | None = None):
     """The :class:`experiments.oracle.IntendedImagePrior` of an edit: renders of its intended shape with the
     SecondStage's settings (rig, look, spp, and the resolution the embedded prior of ``settings`` gets), scored
-    at that prior's working size."""
+    at ``size`` px (None: that prior's working size)."""
     from apap_mi.prior.tiny import default_weights_dir, read_config
     from apap_mi.render import Renderer
     from experiments.oracle import IntendedImagePrior
 
     if inst.target is None or inst.dim != "2d":
         raise ValueError(f"{inst.id}: the ceiling needs a 2D edit with a known intended shape")
-    size = read_config(Path(settings.model) if settings.model else default_weights_dir()).image_size
+    prior_size = read_config(Path(settings.model) if settings.model else default_weights_dir()).image_size
     r = config.resolved(inst.source, inst.edit)
+    size = size or prior_size  # deform renders at twice the prior's size, the preset's resolution being None
     renderer = Renderer(inst.target, views=r.rig, resolution=r.resolution or 2 * size, spp=r.spp, look=r.look,
                         variant=r.variant)
     return IntendedImagePrior(renderer, image_size=size, device=r.device)
