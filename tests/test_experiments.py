@@ -686,3 +686,52 @@ def test_prior_scaling_summary_compares_the_chosen_method_on_the_edits_both_ran(
     assert ps.summary(entry, "ours")["n"] == 0
     with pytest.raises(SystemExit):
         ps.parse(["--train-dir", "x", "--method", "no_such_method"])
+
+
+def test_the_ceiling_prior_pulls_a_render_towards_the_intended_render_and_holds_it_there():
+    """experiments/oracle.py: the gradient w.r.t. the model-space render is x_0 - x_0^intended, the intended
+    shape's render composited over the render's own background (read from its corner); zero for a render that
+    is the intended one (a fixed point), and pointing from it elsewhere."""
+    import torch
+
+    from experiments.oracle import IntendedImagePrior
+
+    g = torch.Generator().manual_seed(0)
+    rgb, mask = torch.zeros(8, 8, 3), torch.zeros(8, 8)
+    rgb[2:6, 3:5], mask[2:6, 3:5] = torch.rand(4, 2, 3, generator=g), 1.0
+
+    class Renderer:  # the intended shape's renderer: one view, rgb over black and its mask
+        mesh = type("Mesh", (), {"V": np.zeros((3, 3))})
+        num_views = 1
+
+        def __call__(self, V, view=0, seed=0, background=None, need_mask=True):
+            return rgb, mask
+
+    prior = IntendedImagePrior(Renderer(), image_size=8)
+    background = torch.tensor([0.2, 0.5, 0.9])
+    answer = (rgb + (1 - mask)[..., None] * background).permute(2, 0, 1)[None]
+
+    def grad(x):
+        x = x.clone().requires_grad_(True)
+        prior.sds_loss(x).backward()
+        return x.grad
+
+    assert grad(answer).abs().max() == 0
+    other = answer.clone()
+    other[..., 2:6, 5] = 0.0  # a column the answer does not have (its corner, the background, kept)
+    g_other = grad(other)
+    assert g_other[..., 2:6, 5].max() < 0 and g_other[..., :, :2].abs().max() == 0  # darker there: pushed up, only there
+
+
+def test_prior_images_projection_measures_the_share_of_the_way_to_the_answer():
+    """experiments/prior_images.py: along = <m, Δ>/|Δ|² and cos = <m, Δ>/(|m||Δ|): 1 and 1 for the whole way,
+    0.5 and 1 for half of it, 0 for a change orthogonal to it, -1 back; NaN where there is no way to go."""
+    from experiments.prior_images import projection
+
+    way = np.array([[1.0, 0.0], [0.0, 2.0]])
+    assert projection(way, way) == pytest.approx((1.0, 1.0))
+    assert projection(0.5 * way, way) == pytest.approx((0.5, 1.0))
+    along, cos = projection(np.array([[0.0, 3.0], [0.0, 0.0]]), way)
+    assert along == 0.0 and cos == 0.0
+    assert projection(-way, way)[0] == -1.0
+    assert all(np.isnan(projection(way, np.zeros_like(way))))

@@ -546,3 +546,16 @@ def test_inputs_are_checked_with_helpful_messages(square_renderer):
         Renderer(mesh, "4d")
     with pytest.raises(ValueError, match="y axis"):
         rig_views([(0.0, 2.0, 0.0)])
+
+
+def test_the_far_2d_rig_frames_the_unit_square_in_the_middle_two_thirds():
+    """Rig '2d' sees exactly [-0.5, 0.5]^2 of z = 0 (a normalised 2D mesh touches the frame); '2d_far', the same
+    camera at 1.5, shows it in the middle two thirds, so a mesh an edit makes 1.5 times as wide stays in view."""
+    from apap_mi.render.cameras import RIGS, project
+
+    corners = np.array([[-0.5, -0.5, 0.0], [0.5, 0.5, 0.0]])
+    near = project(corners, RIGS["2d"][0], 96, 96)
+    far = project(corners, RIGS["2d_far"][0], 96, 96)
+    np.testing.assert_allclose(np.sort(near[:, 0]), [0.0, 96.0], atol=0.05)
+    np.testing.assert_allclose(np.sort(far[:, 0]), [16.0, 80.0], atol=0.05)
+    np.testing.assert_allclose(np.sort(project(1.5 * corners, RIGS["2d_far"][0], 96, 96)[:, 0]), [0.0, 96.0], atol=0.05)
