@@ -592,6 +592,7 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     ("prior_images", "prior_images_far", ["--edits-2d", "24", "--rig", "2d_far"], (".md", ".json")),
     _validation_2d("validation_far", "ours_dds_1draw_nogate_far", "lh_only", edits=12),
     _validation_2d("validation_prior24", "ours_dds_1draw_nogate", "lh_only", edits=12),
+    ("prior_scaling", "prior24_scaling", [], (".md", ".json")),
     ("prior_scaling", "prior_scaling", [], (".md", ".json")),
     ("prior_scaling", "prior_scaling_v1", [], (".md", ".json")),
     ("synth_plausibility", "validation_prior64_3d", ["--split", "validation", "--edits-2d", "0", "--edits-3d", "8",
