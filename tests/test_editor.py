@@ -298,7 +298,7 @@ def test_stop_leaves_a_run_that_resume_finishes(app):
     """Stop, Resume in the editor, Stop again: `apap-mi deform --resume` finishes from the folder alone."""
     make_edit(app)
     app.inputs["prior"].value = "none"
-    app.inputs["iters_first"].value = "600"
+    app.inputs["iters_first"].value = "3000"  # long enough that Stop, pressed at the first live preview, lands in time
     run = app.out / "apap"
     for start in ("run", "resume"):
         previews = app.previews["apap"]
@@ -311,7 +311,7 @@ def test_stop_leaves_a_run_that_resume_finishes(app):
         wait_until(lambda: not app.buttons["resume"].disabled, 10, "Resume to be enabled")
     assert cli(["deform", "--resume", str(run)]) == 0
     report = json.loads((run / "report.json").read_text())
-    assert report["iterations"]["first"] == 600
+    assert report["iterations"]["first"] == 3000
 
 
 def test_arap_and_lh_only_appear_beside_the_result(app):
