@@ -26,22 +26,21 @@ class IntendedImagePrior(Prior):
     APAP-Synth's side views never reach it) and composited behind the intended shape's render over black."""
 
     name = "intended"
-    supports_reference = True  # a reference (DDS) is accepted and not used: the target is the answer itself
 
     def __init__(self, target_renderer, image_size: int = 48, device: str = "cpu") -> None:
         self.sds = SDSConfig()
         self.image_size = int(image_size)
         self.device = torch.device(device)
         self._renderer = target_renderer
-        self._targets: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # view -> (rgb over black, mask)
+        self._target_images: tuple[torch.Tensor, torch.Tensor] | None = None  # (rgb over black, mask), once rendered
 
-    def _target(self, view: int, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-        if view not in self._targets:
+    def _target(self, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._target_images is None:
             V = torch.as_tensor(self._renderer.mesh.V, dtype=torch.float32)
             with torch.no_grad():
-                rgb, mask = self._renderer(V, view=view, seed=0, background=None, need_mask=True)
-            self._targets[view] = (rgb.permute(2, 0, 1)[None].to(self.device), mask[None, None].to(self.device))
-        rgb, mask = self._targets[view]
+                rgb, mask = self._renderer(V, view=0, seed=0, background=None, need_mask=True)
+            self._target_images = (rgb.permute(2, 0, 1)[None].to(self.device), mask[None, None].to(self.device))
+        rgb, mask = self._target_images
         if rgb.shape[-2:] != size:
             raise ValueError(f"the intended shape was rendered at {tuple(rgb.shape[-2:])}, the run renders at {size}")
         return rgb, mask
@@ -50,7 +49,7 @@ class IntendedImagePrior(Prior):
                  progress: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
         if images.shape[0] != 1 or self._renderer.num_views != 1:
             raise ValueError("IntendedImagePrior scores one render of a one-view rig (the 2D rig) at a time")
-        rgb, mask = self._target(0, tuple(images.shape[-2:]))
+        rgb, mask = self._target(tuple(images.shape[-2:]))
         background = images[0, :, 0, 0].detach().view(1, 3, 1, 1)
         target = rgb + (1.0 - mask) * background
         size = (self.image_size, self.image_size)

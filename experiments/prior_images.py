@@ -20,7 +20,7 @@ Class-conditional prior with guidance as the SecondStage's (``TinySDSConfig``), 
 (the family's judgement, as the gate's); ``--lora`` loads the adapter the batch's runs trained
 (``lora_cache`` of the edit's folder) where there is one.
 
-    python experiments/prior_images.py --split validation --edits-2d 12 --jobs 1
+    python experiments/prior_images.py --split validation --edits-2d 24
 
 It needs the edits' L_h only runs (it runs them where missing: a second each). Writes ``NAME.{md,json}``
 (default ``prior_images``) and a figure; ``--from-json`` rewrites the table of a stored JSON.
@@ -76,26 +76,15 @@ def projection(change: np.ndarray, way: np.ndarray) -> tuple[float, float]:
 
 def denoised(prior, x0, t: int, steps: int, generator):
     """SDEdit of model-space images x0 (B, 3, S, S): noised to t with draws of ``generator``, then ``steps`` guided
-    DDIM steps to x̂_0 (the chain of ``TinyPrior.denoised_noise``)."""
-    import dataclasses
-
+    DDIM steps to x̂_0 (:meth:`TinyPrior.ddim_denoise`, the chain of ``--sds-denoise-steps``)."""
     import torch
 
     from apap_mi.prior.tiny import add_noise
 
     eps = torch.randn(x0.shape, generator=generator)
     tt = torch.full((len(x0),), t, dtype=torch.long)
-    a = prior.alphas_cumprod[tt]
-    x_t = add_noise(x0, eps, a)
-    session = dataclasses.replace(prior.sds, denoise_steps=steps)
-    old, prior.sds = prior.sds, session
-    try:
-        with torch.no_grad():
-            e = prior.denoised_noise(x_t, tt)
-    finally:
-        prior.sds = old
-    a = a.view(-1, 1, 1, 1)
-    return (x_t - (1 - a).sqrt() * e) / a.sqrt()
+    with torch.no_grad():
+        return prior.ddim_denoise(add_noise(x0, eps, prior.alphas_cumprod[tt]), tt, steps)
 
 
 def run(args):

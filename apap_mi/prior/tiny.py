@@ -307,16 +307,21 @@ class TinyPrior(Prior):
             raise ValueError(f"sds.denoise_steps must be at least 1, got {k}")
         if k == 1:
             return self._guided(x_t, t)
+        return implied_noise(x_t, self.ddim_denoise(x_t, t, k), self.alphas_cumprod[t])
+
+    def ddim_denoise(self, x_t: torch.Tensor, t: torch.Tensor, steps: int) -> torch.Tensor:
+        """x0_hat of x_t at timesteps t (B,) after ``steps`` deterministic DDIM steps (eta 0), each guided as SDS
+        (:meth:`_guided`), at the timesteps :func:`apap_mi.prior.base.ddim_timesteps` (SDEdit's denoising)."""
         x = x_t
-        steps = ddim_timesteps(t, k)
-        for j, tj in enumerate(steps):
+        timesteps = ddim_timesteps(t, steps)
+        for j, tj in enumerate(timesteps):
             a = self.alphas_cumprod[tj].view(-1, 1, 1, 1)
             e = self._guided(x, tj)
             x0_hat = (x - (1.0 - a).sqrt() * e) / a.sqrt()
-            if j + 1 < k:
-                a_next = self.alphas_cumprod[steps[j + 1]].view(-1, 1, 1, 1)
+            if j + 1 < steps:
+                a_next = self.alphas_cumprod[timesteps[j + 1]].view(-1, 1, 1, 1)
                 x = a_next.sqrt() * x0_hat + (1.0 - a_next).sqrt() * e
-        return implied_noise(x_t, x0_hat, self.alphas_cumprod[t])
+        return x0_hat
 
     def _guided(self, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """The guided noise prediction of SDS (CFG with the category; the null class alone without one)."""
