@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from apap_mi.errors import ConfigError
-from apap_mi.options import INITS, LOOKS, OPTIMIZERS, PRIORS, SDS_VARIANTS, STAGES
+from apap_mi.options import INITS, LOOKS, OPTIMIZERS, PRIORS, SDS_FRAMES, SDS_VARIANTS, STAGES
 from apap_mi.presets import FIELDS as PRESET_FIELDS
 from apap_mi.presets import LORA_BACKGROUNDS, LORA_SCOPES, PRESET_NAMES, RIGS, default_preset, names_for, preset
 
@@ -21,7 +21,7 @@ if TYPE_CHECKING:  # only for annotations: `apap-mi CMD --help` builds its flags
 CHOICES = {"prior": PRIORS, "preset": PRESET_NAMES, "init": INITS, "stages": STAGES, "look": LOOKS,
            "dim": ("auto", "2d", "3d"), "rig": RIGS, "lora_background": LORA_BACKGROUNDS, "lora_scope": LORA_SCOPES,
            "optimizer_second": OPTIMIZERS,
-           "sds_variant": SDS_VARIANTS}
+           "sds_variant": SDS_VARIANTS, "sds_frame": SDS_FRAMES}
 """The fields that take one of a fixed set of names (checked by ``validate``, offered by the CLI); a field
 whose default is None may also be None (filled by ``resolved``)."""
 
@@ -106,6 +106,12 @@ class DeformConfig:
     (towards its family's mean) cancels, as does eps, so what is left asks only that the change from the
     source be one the prior finds likely (``apap_mi.prior.base.dds_gradient``); it costs a second render
     (without gradients) and twice the denoiser's batch. None -> from the preset."""
+    sds_frame: str | None = None
+    """How the renders the prior scores are framed: 'source' (the paper's: the rig's cameras around the source's
+    unit box, so a shape an edit makes taller is seen taller) or 'shape' (each render around the deformed shape's
+    own unit box at that iteration, centre and scale held constant in the gradient: the prior judges its
+    proportions, as its training renders showed each sample in its own box; the handles still set its size).
+    None -> from the preset."""
     smooth_length: float | None = None
     """Smoothing length (normalised units) of the Large Steps preconditioner (Nicolet et al. 2021)
     applied to the SecondStage gradient of J on the face graph, (I + lambda L_F)^-1 with

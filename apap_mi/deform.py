@@ -777,12 +777,22 @@ def _result(problem: Problem, config: DeformConfig, state: _State, safeguards: S
                   safeguards=safeguards if safeguards is not None else Safeguards())
 
 
+def framed(V: torch.Tensor) -> torch.Tensor:
+    """V (N, 3) moved into its own unit box (:func:`apap_mi.geometry.mesh.unit_box`: the box's centre at the origin,
+    its largest side 1), with the box's centre and scale held constant in the gradient: what ``sds_frame`` 'shape'
+    renders. A source already in its unit box is unchanged."""
+    box = V.detach()
+    lo, hi = box.min(dim=0).values, box.max(dim=0).values
+    return (V - 0.5 * (lo + hi)) / (hi - lo).max().clamp_min(1e-12)
+
+
 def _make_sds_term(renderer, prior, config: DeformConfig, V_source=None):
     """L_SDS(R(V, C_i)) for a view sampled uniformly per iteration, over a random background; the prior
     is told how far the SecondStage has come (for a timestep schedule, ``SDSConfig.t_max_end``). With
     ``config.sds_variant`` 'dds', ``V_source`` (the source's vertices) is rendered from the same view over
     the same background with the same samples, as the reference of the delta denoising score, by a twin
-    of ``renderer`` (:meth:`Renderer.twin`: its scene keeps the source, so no iteration rebuilds it)."""
+    of ``renderer`` (:meth:`Renderer.twin`: its scene keeps the source, so no iteration rebuilds it). With
+    ``config.sds_frame`` 'shape' the deformed shape is shown in its own unit box (:func:`framed`)."""
     if config.sds_variant == "dds" and V_source is None:
         raise ValueError("sds_variant 'dds' needs the source's vertices (V_source)")
     V_ref = torch.as_tensor(V_source, dtype=torch.float32) if config.sds_variant == "dds" else None
@@ -794,7 +804,9 @@ def _make_sds_term(renderer, prior, config: DeformConfig, V_source=None):
         render_seed = int(torch.randint(2**31 - 1, (1,), generator=gen))
         reference = None
         with timer("render"):
-            rgb, _ = renderer(V.float(), view=view, seed=render_seed, background=background.to(V.device), need_mask=False)
+            shown = framed(V) if config.sds_frame == "shape" else V
+            rgb, _ = renderer(shown.float(), view=view, seed=render_seed, background=background.to(V.device),
+                              need_mask=False)
             if V_ref is not None:
                 with torch.no_grad():
                     ref, _ = source_renderer(V_ref.to(V.device), view=view, seed=render_seed,

@@ -14,6 +14,10 @@ LOOKS = ("unlit", "shaded")
 OPTIMIZERS = ("adam", "uniform_adam")
 """Update rules of the SecondStage on J (``apap_mi.optim``): Adam (the paper's), or Adam with one step
 normaliser for all of J (Large Steps, Nicolet et al. 2021), which moves weakly pushed faces less."""
+SDS_FRAMES = ("source", "shape")
+"""How each SecondStage render the prior scores is framed: by the fixed cameras around the source's unit box (the
+paper's), or around the deformed shape's own unit box at that iteration, as the embedded priors' training renders
+are (each sample in its own box; ``apap_mi.deform.framed``)."""
 SDS_VARIANTS = ("sds", "dds")
 """Score distillation of the SecondStage: the paper's SDS, or the delta denoising score (Hertz et al. 2023)
 against the source's renders (``apap_mi.prior.base.dds_gradient``)."""

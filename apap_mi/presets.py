@@ -75,6 +75,8 @@ class Preset:
     one-step prediction of Eqn. 6; ``apap_mi.prior.base.SDSConfig.denoise_steps``)."""
     sds_variant: str = "sds"
     """Score distillation of the SecondStage (one of ``apap_mi.options.SDS_VARIANTS``; the paper: 'sds')."""
+    sds_frame: str = "source"
+    """Framing of the renders the prior scores (one of ``apap_mi.options.SDS_FRAMES``; the paper: 'source')."""
     smooth_length: float = 0.0
     """Large Steps smoothing length of the SecondStage gradient of J (the paper: 0, plain Adam)."""
     optimizer_second: str = "adam"

@@ -85,6 +85,9 @@ class Method:
     prior whose images were right, not a method (2D APAP-Synth edits only)."""
     oracle_size: int | None = None
     """The working size (px) at which the ceiling compares the renders; None: the embedded prior's."""
+    exemplars: str | None = None
+    """Alg. 1 with the exemplar prior of this folder (relative to the repository; :mod:`apap_mi.prior.exemplar`)
+    in place of the embedded DDPM, with the embedded preset's settings."""
     overrides: tuple[tuple[str, object], ...] = ()
     """DeformConfig fields set for this method (the ablation switch)."""
 
@@ -204,6 +207,25 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # ... comparing at 16 px instead of 48: a prior that would know only the coarse shape, but know it right.
     Method("oracle_intended_16", "Ceiling at 16 px", oracle=True, oracle_size=16,
            overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False))),
+    # The exemplar prior (apap_mi/prior/exemplar.py): the exact denoiser of renders of the training seeds in place of
+    # the embedded DDPM, with the 2D default's SecondStage (DDS, one draw) or the paper's SDS; no gate, no LoRA.
+    Method("exemplar_dds_nogate", "Exemplar prior (DDS, no gate)",
+           exemplars="experiments/runs/exemplar/set1000",
+           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
+    Method("exemplar_sds_nogate", "Exemplar prior (SDS, no gate)",
+           exemplars="experiments/runs/exemplar/set1000",
+           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
+    # ... with each render the prior scores framed around the deformed shape's own unit box (sds_frame 'shape'), as
+    # the priors' training renders are: the prior then judges the shape's proportions, not its size in the source's frame.
+    Method("exemplar_sds_framed_nogate", "Exemplar prior (SDS, framed, no gate)",
+           exemplars="experiments/runs/exemplar/set1000",
+           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False),
+                      ("sds_frame", "shape")) + _RUN_SECOND),
+    Method("exemplar_dds_framed_nogate", "Exemplar prior (DDS, framed, no gate)",
+           exemplars="experiments/runs/exemplar/set1000",
+           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("lora", False), ("sds_frame", "shape")) + _RUN_SECOND),
+    Method("ours_dds_framed_nogate", "Ours (DDS, 1 draw, no gate, framed)",
+           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("sds_frame", "shape")) + _RUN_SECOND),
     # ... with the instance LoRA on the ResNet blocks' convolutions too, not only on the attention projections
     # (the embedded prior's only attention works at 6 x 6 pixels, too coarse to learn an instance's thin parts).
     Method("ours_dds_1draw_nogate_res", "Ours (DDS, 1 draw, no gate, LoRA + resnets)",
@@ -677,6 +699,10 @@ def _run_deform(inst: Instance, method: Method, settings: RunSettings, out: Path
 
     resume = (out / "state.pt").is_file() and not is_complete(out)
     prior = oracle_prior(inst, config, settings, method.oracle_size) if method.oracle else None
+    if method.exemplars is not None:
+        from apap_mi.prior.exemplar import ExemplarPrior
+
+        prior = ExemplarPrior.load(REPO / method.exemplars, object_name=inst.object_name, device=config.device)
     try:
         result = deform(inst.source, inst.edit, config, out_dir=out, resume=resume, progress=progress, prior=prior)
     except DeformError:

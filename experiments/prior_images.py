@@ -29,6 +29,7 @@ It needs the edits' L_h only runs (it runs them where missing: a second each). W
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -52,11 +53,17 @@ def parse(argv):
     p.add_argument("--lora", action="store_true", help="load the instance LoRA of the batch's runs where there is one")
     p.add_argument("--model", type=Path, help="embedded prior weights (default: shipped)")
     p.add_argument("--rig", help="camera rig of the renders (default: the 2D preset's)")
+    p.add_argument("--exemplars", type=Path, help="an exemplar prior's folder (apap_mi.prior.exemplar) in place of the "
+                   "embedded DDPM")
+    p.add_argument("--bandwidth", type=float, default=None, help="the exemplar prior's kernel width h (default: its own)")
+    p.add_argument("--exemplar-size", type=int, default=None, help="the exemplar prior's working size (default: its own)")
     p.add_argument("--name", default="prior_images")
     p.add_argument("--runs", type=Path, default=common.RUNS)
     p.add_argument("--out", type=Path, default=common.RESULTS)
     common.add_from_json_argument(p)
     args = p.parse_args(argv)
+    if args.exemplars is not None and args.lora:
+        p.error("--lora loads the embedded DDPM's adapters; the exemplar prior (--exemplars) has none")
     if min(args.ddim_steps, args.backgrounds, args.draws, args.edits_2d) < 1:
         p.error("--ddim-steps, --backgrounds, --draws and --edits-2d must be at least 1")
     if not all(0 < t < 1 for t in args.ts):
@@ -87,9 +94,16 @@ def denoised(prior, x0, t: int, steps: int, generator):
         return prior.ddim_denoise(add_noise(x0, eps, prior.alphas_cumprod[tt]), tt, steps)
 
 
-def run(args):
-    import dataclasses
+def exemplar_prior(args, category):
+    """The exemplar prior of ``--exemplars`` with ``--bandwidth`` and ``--exemplar-size`` where given."""
+    from apap_mi.prior.exemplar import ExemplarPrior, read_exemplar_config
 
+    config = read_exemplar_config(args.exemplars)
+    changes = {k: v for k, v in (("bandwidth", args.bandwidth), ("image_size", args.exemplar_size)) if v is not None}
+    return ExemplarPrior.load(args.exemplars, object_name=category, config=dataclasses.replace(config, **changes))
+
+
+def run(args):
     import torch
 
     from apap_mi.prior.tiny import TinyPrior, to_model_space
@@ -105,7 +119,8 @@ def run(args):
         folder = root / task.id
         inst = common.load_instance(folder)
         V_h = np.load(common.method_dir(root, task.id, "lh_only") / "result.npz")["V"]
-        prior = TinyPrior(args.model, object_name=inst.category)
+        prior = (TinyPrior(args.model, object_name=inst.category) if args.exemplars is None
+                 else exemplar_prior(args, inst.category))
         lora = folder / "lora_cache"
         adapted = bool(args.lora and lora.is_dir())
         if adapted:
@@ -148,7 +163,8 @@ def run(args):
         panels.append(torch.stack(shown))
     data = {"machine": common.machine(), "settings": settings.describe(), "split": args.split, "ts": args.ts,
             "ddim_steps": args.ddim_steps, "backgrounds": args.backgrounds, "draws": args.draws,
-            "lora": args.lora, "rig": args.rig, "rows": rows}
+            "lora": args.lora, "rig": args.rig,
+            "exemplars": None if args.exemplars is None else dataclasses.asdict(prior.exemplar), "rows": rows}
     stem = common.output_stem(args.out, args.name, False)
     figure = figure_of(panels, [r["task"] for r in rows], args.ts, stem.parent / (stem.name + ".png"))
     return data, stem, figure

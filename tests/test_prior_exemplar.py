@@ -1,0 +1,159 @@
+"""The exemplar prior: its closed-form posterior mean against brute-force references, and SDS on it."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from apap_mi.prior.exemplar import ExemplarConfig, ExemplarPrior, read_exemplar_config, save_exemplars
+from apap_mi.prior.tiny import add_noise
+
+S = 8
+
+
+def _exemplars(n=4, seed=0):
+    """n random coloured squares of different sizes over black, labels 0, 0, 1, 1, ..."""
+    rng = np.random.default_rng(seed)
+    images = np.zeros((n, S, S, 3), np.uint8)
+    masks = np.zeros((n, S, S), np.uint8)
+    for i in range(n):
+        lo, hi = 1 + i % 3, S - 1 - (i // 2) % 2
+        masks[i, lo:hi, lo:hi] = 255
+        images[i, lo:hi, lo:hi] = rng.integers(0, 256, 3)
+    return images, masks, np.arange(n) // 2
+
+
+def _composite(images, masks, i, bg):
+    rgb = torch.as_tensor(images[i]).permute(2, 0, 1).float() / 255
+    m = torch.as_tensor(masks[i]).float()[None] / 255
+    return ((rgb + (1 - m) * torch.as_tensor(bg).view(3, 1, 1)) * 2 - 1)[None]
+
+
+def _prior(n=4, **config):
+    images, masks, labels = _exemplars(n)
+    prior = ExemplarPrior(images, masks, labels, ("a", "b"), ExemplarConfig(image_size=S, **config), category="b")
+    return prior, images, masks
+
+
+def test_posterior_mean_of_a_lightly_noised_exemplar_is_that_exemplar_over_its_background():
+    prior, images, masks = _prior()
+    x0 = _composite(images, masks, 3, [0.2, 0.5, 0.9])
+    t = torch.tensor([50])
+    a = prior.alphas_cumprod[t]
+    x_t = add_noise(x0, torch.randn(x0.shape, generator=torch.Generator().manual_seed(0)), a)
+    right = prior.posterior_mean(x_t, a, torch.tensor([1]))
+    wrong = prior.posterior_mean(x_t, a, torch.tensor([0]))  # class 'a' has other squares only
+    assert (right - x0).abs().max() < 0.05
+    assert (wrong - x0).abs().max() > 0.5
+
+
+def test_posterior_mean_matches_brute_force_integration_over_exemplars_and_background():
+    """E[x0 | x_t] by summing over exemplars and their mirror images and integrating the background colour on a
+    grid (a flat prior on a wide range, as the closed form assumes), at a noise level where several exemplars share
+    the weight."""
+    prior, images, masks = _prior()
+    t = torch.tensor([600])
+    a = prior.alphas_cumprod[t]
+    x_t = add_noise(_composite(images, masks, 2, [0.4, 0.4, 0.4]), torch.randn(1, 3, S, S, generator=torch.Generator().manual_seed(1)), a)
+    y, var = (x_t / a.sqrt())[0].double(), float((1 - a) / a)
+    grid = torch.linspace(-6, 7, 4001, dtype=torch.float64)
+    log_z, means = [], []
+    for i, flip in ((2, False), (3, False), (2, True), (3, True)):  # class 'b'
+        u = torch.as_tensor(images[i]).permute(2, 0, 1).double() / 255 * 2 - 1
+        n = 1 - torch.as_tensor(masks[i]).double() / 255
+        if flip:
+            u, n = u.flip(-1), n.flip(-1)
+        lz, mean = 0.0, torch.empty(3, S, S, dtype=torch.float64)
+        for c in range(3):
+            x = u[c][None] + 2 * n[None] * grid.view(-1, 1, 1)  # (G, S, S)
+            ll = -((y[c][None] - x) ** 2).sum((1, 2)) / (2 * var)
+            p = torch.softmax(ll, 0)
+            lz += float(torch.logsumexp(ll, 0))
+            mean[c] = (p.view(-1, 1, 1) * x).sum(0)
+        log_z.append(lz)
+        means.append(mean)
+    w = torch.softmax(torch.tensor(log_z), 0)
+    reference = sum(wi * m for wi, m in zip(w, means))
+    ours = prior.posterior_mean(x_t, a, torch.tensor([1]))[0].double()
+    # the closed form clamps each exemplar's background to [0, 1]; at this noise the grid's mean stays inside it
+    assert torch.allclose(ours, reference, atol=2e-3), float((ours - reference).abs().max())
+    assert float(w.sort().values[-2]) > 0.02  # several exemplars matter, so the weights were tested, not only a winner
+
+
+def test_bandwidth_moves_the_posterior_mean_towards_the_input():
+    prior, images, masks = _prior(bandwidth=1e3)
+    t = torch.tensor([300])
+    a = prior.alphas_cumprod[t]
+    x_t = torch.randn(1, 3, S, S, generator=torch.Generator().manual_seed(2))
+    assert torch.allclose(prior.posterior_mean(x_t, a, torch.tensor([1])), x_t / a.sqrt(), atol=1e-4)
+
+
+def test_sds_gradient_pulls_a_shifted_exemplar_back_and_vanishes_at_the_exemplar():
+    prior, images, masks = _prior()
+    prior.sds = dataclasses.replace(prior.sds, t_max=0.5)  # the embedded preset's range
+    x0 = (_composite(images, masks, 3, [0.3, 0.6, 0.3]) + 1) / 2  # image space [0, 1]
+    shifted = x0.roll(1, dims=-2)  # down one pixel (a sideways shift can equal a mirror image)
+
+    def grad(img):
+        x = img.clone().requires_grad_(True)
+        g = torch.Generator().manual_seed(0)
+        sum(prior.sds_loss(x, g) for _ in range(32)).backward()
+        return x.grad
+
+    g_shifted, g_exact = grad(shifted), grad(x0)
+    away = (shifted - x0).flatten()
+    cos = float(g_shifted.flatten() @ away / (g_shifted.norm() * away.norm()))
+    assert cos > 0.8  # descending the gradient moves the image back towards the exemplar
+    assert g_exact.norm() < 0.1 * g_shifted.norm()
+
+
+def test_finetune_makes_the_source_a_fixed_point():
+    prior, images, masks = _prior()
+    source = _composite(images, masks, 0, [0.0, 0.0, 0.0])  # class 'a's square, not an exemplar of 'b'
+    t = torch.tensor([30])
+    a = prior.alphas_cumprod[t]
+    x_t = add_noise(_composite(images, masks, 0, [0.5, 0.5, 0.5]), torch.randn(1, 3, S, S, generator=torch.Generator().manual_seed(3)), a)
+    before = prior.posterior_mean(x_t, a, torch.tensor([1]))
+    prior.finetune((source + 1) / 2, torch.as_tensor(masks[:1]).float()[:, None] / 255, steps=0)
+    after = prior.posterior_mean(x_t, a, torch.tensor([1]))
+    target = _composite(images, masks, 0, [0.5, 0.5, 0.5])
+    assert (after - target).abs().max() < 0.05 < (before - target).abs().max()
+
+
+def test_save_and_load_round_trip(tmp_path):
+    images, masks, labels = _exemplars()
+    config = ExemplarConfig(image_size=S, bandwidth=0.1)
+    save_exemplars(tmp_path, images, masks, labels, ("a", "b"), config)
+    assert read_exemplar_config(tmp_path) == config
+    prior = ExemplarPrior.load(tmp_path, object_name="a b c")  # the category the name mentions
+    assert prior.category == "a" and prior.exemplar == config
+    with pytest.raises(FileNotFoundError, match="save_exemplars"):
+        ExemplarPrior.load(tmp_path / "missing")
+
+
+def test_bad_input_is_refused():
+    images, masks, labels = _exemplars()
+    with pytest.raises(ValueError, match="bandwidth"):
+        ExemplarPrior(images, masks, labels, ("a", "b"), ExemplarConfig(image_size=S, bandwidth=-1.0))
+    with pytest.raises(ValueError, match="as many"):
+        ExemplarPrior(images, masks[:2], labels, ("a", "b"), ExemplarConfig(image_size=S))
+    assert math.isfinite(float(ExemplarPrior(images, masks, labels, ("a", "b"), ExemplarConfig(image_size=S)).alphas_cumprod[0]))
+
+
+def test_framed_puts_a_shape_in_its_unit_box_and_holds_the_box_in_the_gradient():
+    from apap_mi.deform import framed
+    from apap_mi.geometry.mesh import unit_box
+
+    V = torch.rand(20, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    unit = torch.as_tensor(unit_box(V.numpy()).to_unit(V.numpy()))
+    assert torch.allclose(framed(unit), unit)  # a shape in its unit box is left as it is
+    moved = (2.5 * V + torch.tensor([0.3, -1.0, 0.2], dtype=torch.float64)).requires_grad_(True)
+    assert torch.allclose(framed(moved), unit)  # framing forgets the shape's size and place
+    framed(moved)[:, 1].sum().backward()
+    box = (moved.detach().max(0).values - moved.detach().min(0).values).max()
+    assert torch.allclose(moved.grad[:, 1], torch.full((20,), 1 / float(box), dtype=torch.float64))
+    assert torch.count_nonzero(moved.grad[:, [0, 2]]) == 0
