@@ -1,7 +1,10 @@
 """Names of the choices Alg. 1 offers (kept free of heavy imports so the command line starts fast)."""
 
-PRIORS = ("tiny", "sd", "none")
-"""Image priors: the embedded DDPM, Stable Diffusion 2.1-base + LoRA, or none (L_h only)."""
+PRIORS = ("tiny", "exemplar", "sd", "none")
+"""Image priors: the embedded DDPM, the embedded exemplar prior (the exact denoiser of its training renders,
+``apap_mi.prior.exemplar``), Stable Diffusion 2.1-base + LoRA, or none (L_h only)."""
+EMBEDDED_PRIORS = ("tiny", "exemplar")
+"""The priors shipped in the package, which know the APAP-Synth categories by name."""
 INITS = ("lh", "arap", "poisson", "transforms", "transforms_poisson")
 """FirstStage variants of Table 1 (optimise L_h, the ARAP result, a Poisson solve with hard handles), and
 the same two from the Jacobians turned by the handles' rotations (supplementary, complex 3D deformations)."""

@@ -144,6 +144,13 @@ _EMBEDDED_SOURCE = ("paper's schedule; SecondStage chosen on APAP-Synth validati
                     "sds_strength.md, levers_validation.md, gate_validation.md, validation_dds.md, validation_3d.md); trust "
                     "region: the IoU bar of outside_family.md")
 
+# The exemplar prior's SecondStage in 2D: the embedded DDPM's (DDS, one draw, uniform Adam at lr 1e-3, smoothing, the
+# skip for unknown objects and the trust region) without its gate, whose threshold was set for the DDPM's denoising
+# error (experiments/results/validation_exemplar.md).
+_EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0)
+_EXEMPLAR_SOURCE = ("the embedded preset's SecondStage, chosen on APAP-Synth validation edits with the exemplar prior "
+                    "(experiments/results/validation_exemplar.md)")
+
 PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "sd", "2d"): Preset(resolution=512, **_PAPER_2D),
     ("paper", "sd", "3d"): Preset(resolution=512, **_PAPER_3D),
@@ -152,6 +159,11 @@ PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "tiny", "3d"): Preset(resolution=None, source=_TINY, **_PAPER_3D),
     ("embedded", "tiny", "2d"): Preset(resolution=None, source=_EMBEDDED_SOURCE, **_EMBEDDED_2D, **_PAPER_2D),
     ("embedded", "tiny", "3d"): Preset(resolution=None, source=_EMBEDDED_SOURCE, **_EMBEDDED_3D, **_PAPER_3D),
+    # the exemplar prior (32 px) gets 64 px renders; its own SecondStage: see _EXEMPLAR_2D
+    ("paper", "exemplar", "2d"): Preset(resolution=None, source=_TINY, **_PAPER_2D),
+    ("paper", "exemplar", "3d"): Preset(resolution=None, source=_TINY, **_PAPER_3D),
+    ("embedded", "exemplar", "2d"): Preset(resolution=None, source=_EXEMPLAR_SOURCE, **_EXEMPLAR_2D, **_PAPER_2D),
+    ("embedded", "exemplar", "3d"): Preset(resolution=None, source=_EXEMPLAR_SOURCE, **_EMBEDDED_3D, **_PAPER_3D),
     # L_h only: no prior, no SecondStage; 256 px pictures
     ("paper", "none", "2d"): Preset(resolution=256, source="paper's FirstStage", **_PAPER_2D),
     ("paper", "none", "3d"): Preset(resolution=256, source="paper's FirstStage", **_PAPER_3D),
@@ -167,7 +179,7 @@ PRESETS: dict[tuple[str, str, str], Preset] = {
 PRESET_NAMES = tuple(dict.fromkeys(name for name, _, _ in PRESETS))
 """The named presets, in the table's order."""
 
-DEFAULT_PRESET: dict[str, str] = {"sd": "paper", "tiny": "embedded", "none": "paper"}
+DEFAULT_PRESET: dict[str, str] = {"sd": "paper", "tiny": "embedded", "exemplar": "embedded", "none": "paper"}
 """prior -> the preset it gets when ``DeformConfig.preset`` is None (the only place that names it)."""
 
 FIELDS = tuple(f.name for f in fields(Preset) if f.name != "source")
@@ -181,7 +193,7 @@ FIRST_STAGE_FIELDS = ("iters_first", "region_handles", "region_anchors", "keep_p
 
 
 def preset(prior: str, dim: str, name: str | None = None) -> Preset:
-    """The defaults for ``prior`` ('sd', 'tiny', 'none') in ``dim`` ('2d', '3d') of preset ``name``
+    """The defaults for ``prior`` ('sd', 'tiny', 'exemplar', 'none') in ``dim`` ('2d', '3d') of preset ``name``
     (None: the prior's :data:`DEFAULT_PRESET`)."""
     name = default_preset(prior) if name is None else name
     try:

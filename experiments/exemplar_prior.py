@@ -38,7 +38,6 @@ def parse(argv):
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--image-size", type=int, default=32)
     b.add_argument("--bandwidth", type=float, default=0.0)
-    b.add_argument("--instance-weight", type=float, default=0.0)
     b.add_argument("--kinds", nargs="+", default=["2d"], choices=("2d", "3d"))
     args = p.parse_args(argv)
     if args.command == "render":
@@ -48,8 +47,8 @@ def parse(argv):
         if not (TRAIN_SEEDS.start <= first < stop <= TRAIN_SEEDS.stop):
             p.error(f"--seeds must lie in the training seeds {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}, "
                     f"got {first} {stop}")
-    elif args.image_size < 4 or args.bandwidth < 0 or args.instance_weight < 0:
-        p.error("--image-size must be at least 4, --bandwidth and --instance-weight at least 0")
+    elif args.image_size < 4 or args.bandwidth < 0:
+        p.error("--image-size must be at least 4 and --bandwidth at least 0")
     return args
 
 
@@ -76,7 +75,7 @@ def build(args) -> None:
     images = np.concatenate([s.images[k] for s, k in zip(sets, keep)])
     masks = np.concatenate([s.masks[k] for s, k in zip(sets, keep)])
     labels = np.concatenate([s.labels[k] for s, k in zip(sets, keep)])
-    config = ExemplarConfig(image_size=args.image_size, bandwidth=args.bandwidth, instance_weight=args.instance_weight)
+    config = ExemplarConfig(image_size=args.image_size, bandwidth=args.bandwidth)
     out = save_exemplars(args.out, images, masks, labels, categories, config)
     counts = ", ".join(f"{c} {int((labels == i).sum())}" for i, c in enumerate(categories))
     print(f"{len(images)} exemplars ({counts}) -> {out}")

@@ -213,7 +213,9 @@ def table(data: dict, figure: Path | None) -> list[tuple[str, str]]:
     m = data["machine"]
     notes = (f"- {len(data['rows'])} APAP-Synth {data['split']} 2D edits; SDEdit from the L_h only result with "
              f"{data['ddim_steps']} guided DDIM steps, {data['backgrounds']} background colours x {data['draws']} noises "
-             f"per t; prior `tiny` (weights {data['settings'].get('weights')}), "
+             f"per t; "
+             + (f"prior `tiny` (weights {data['settings'].get('weights')}), " if not data.get("exemplars") else
+                "the exemplar prior (" + ", ".join(f"{k} {v}" for k, v in data["exemplars"].items()) + "), ")
              + ("instance LoRA of the runs where present" if data["lora"] else "no instance LoRA")
              + (f"; rig `{data['rig']}`" if data.get("rig") else "") + ".\n"
              f"- along: fraction of the way from the L_h render to the intended render that the prior's mean change "

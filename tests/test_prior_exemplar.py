@@ -111,19 +111,6 @@ def test_sds_gradient_pulls_a_shifted_exemplar_back_and_vanishes_at_the_exemplar
     assert g_exact.norm() < 0.1 * g_shifted.norm()
 
 
-def test_finetune_makes_the_source_a_fixed_point():
-    prior, images, masks = _prior()
-    source = _composite(images, masks, 0, [0.0, 0.0, 0.0])  # class 'a's square, not an exemplar of 'b'
-    t = torch.tensor([30])
-    a = prior.alphas_cumprod[t]
-    x_t = add_noise(_composite(images, masks, 0, [0.5, 0.5, 0.5]), torch.randn(1, 3, S, S, generator=torch.Generator().manual_seed(3)), a)
-    before = prior.posterior_mean(x_t, a, torch.tensor([1]))
-    prior.finetune((source + 1) / 2, torch.as_tensor(masks[:1]).float()[:, None] / 255, steps=0)
-    after = prior.posterior_mean(x_t, a, torch.tensor([1]))
-    target = _composite(images, masks, 0, [0.5, 0.5, 0.5])
-    assert (after - target).abs().max() < 0.05 < (before - target).abs().max()
-
-
 def test_save_and_load_round_trip(tmp_path):
     images, masks, labels = _exemplars()
     config = ExemplarConfig(image_size=S, bandwidth=0.1)

@@ -93,10 +93,16 @@ def iterations_of(config: DeformConfig, mesh: Mesh, edit) -> tuple[int, int]:
 def _prior_knows(config: DeformConfig) -> bool:
     """Whether the run's prior will know the object (``Prior.knows_object``), without loading it: the embedded
     prior matches the object name against its weights' categories; Stable Diffusion knows every object."""
-    if config.prior != "tiny":
+    from apap_mi.options import EMBEDDED_PRIORS
+
+    if config.prior not in EMBEDDED_PRIORS:
         return True
     from apap_mi.prior.tiny import categories_of, match_category
 
+    if config.prior == "exemplar":
+        from apap_mi.prior.exemplar import exemplar_categories
+
+        return match_category(config.object_name, exemplar_categories(config.model)) is not None
     return match_category(config.object_name, categories_of(config.model)) is not None
 
 

@@ -20,14 +20,14 @@ as the DDPM's flip augmentation.
 
 It implements :class:`apap_mi.prior.tiny.TinyPrior`'s noise prediction (``_unet``), so SDS, DDS, the
 k-step denoising, the gate's denoising error and the category matching are the embedded prior's own code.
-Instance adaptation adds the source's renders to the exemplars of its category, weighted (``finetune``).
+It has no instance adaptation (``supports_finetune`` is False): the SecondStage's delta denoising score already
+makes the source a fixed point.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,9 +51,6 @@ class ExemplarConfig:
     """Square resolution the denoiser works at; exemplars and renders are resized to it (antialiased)."""
     bandwidth: float = 0.0
     """h: width of the Gaussian kernel that smooths the exemplars, in model-space units ([-1, 1] pixels)."""
-    instance_weight: float = 0.0
-    """Prior weight of the source's renders added by :meth:`ExemplarPrior.finetune`, as a fraction of the
-    category's exemplars' total weight (0: the source is one exemplar among the others)."""
     num_train_timesteps: int = 1000
     """T of the noise schedule (the embedded DDPM's, so SDS's timestep settings mean the same)."""
     beta_schedule: str = "squaredcos_cap_v2"
@@ -188,29 +185,15 @@ class ExemplarPrior(TinyPrior):
             return self._unet(x_t, t, labels)
         return super()._guided(x_t, t)
 
-    # -- instance adaptation -------------------------------------------------------------------------
-    def finetune(self, images: torch.Tensor, masks: torch.Tensor, steps: int,
-                 generator: torch.Generator | None = None, progress: bool = True) -> list[float]:
-        """Add the source's renders (N, 3, H, W) over black with masks (N, 1, H, W) to the exemplars of the
-        current category (and their mirror images), together weighted ``instance_weight`` of the category's
-        exemplars (at least one exemplar's weight each). ``steps`` is not used: there is nothing to train.
-        Returns an empty loss list."""
-        if self.category is None:
-            raise ValueError("the exemplar prior adapts to an instance of a known category; none is selected")
-        rgb = (images.permute(0, 2, 3, 1).clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
-        m = (masks[:, 0].clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
-        u, n = _model_space(rgb, m, self.image_size)
-        u, n = torch.cat([u, u.flip(-1)]).to(self.device), torch.cat([n, n.flip(-1)]).to(self.device)
-        K = int((self._labels == self._label).sum())
-        share = max(self.exemplar.instance_weight * K / len(u), 1.0)
-        self._u, self._n = torch.cat([self._u, u]), torch.cat([self._n, n])
-        self._labels = torch.cat([self._labels, torch.full((len(u),), self._label, device=self.device)])
-        self._log_prior = torch.cat([self._log_prior, torch.full((len(u),), math.log(share), device=self.device)])
-        self._cache.clear()
-        return []
-
     def fixed_weights(self):
         return contextlib.nullcontext(self)
+
+    @property
+    def supports_finetune(self) -> bool:
+        return False
+
+    def finetune(self, images, masks, steps, generator=None, progress=True):
+        raise NotImplementedError("the exemplar prior has no instance adaptation")
 
 
 def _model_space(images: np.ndarray, masks: np.ndarray, size: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -222,6 +205,20 @@ def _model_space(images: np.ndarray, masks: np.ndarray, size: int) -> tuple[torc
         rgb = F_nn.interpolate(rgb, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
         m = F_nn.interpolate(m, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
     return rgb * 2.0 - 1.0, 1.0 - m
+
+
+def default_exemplar_dir() -> Path:
+    """The exemplar set shipped inside the package."""
+    from importlib import resources
+
+    return Path(str(resources.files("apap_mi") / "data" / "exemplar_prior"))
+
+
+def exemplar_categories(directory: str | Path | None = None) -> tuple[str, ...]:
+    """The category names of an exemplar set (the shipped one by default), without loading its renders."""
+    directory = Path(directory) if directory is not None else default_exemplar_dir()
+    with np.load(directory / EXEMPLARS_FILE) as z:
+        return tuple(str(c) for c in z["categories"])
 
 
 def read_exemplar_config(directory: str | Path) -> ExemplarConfig:

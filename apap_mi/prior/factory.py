@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from apap_mi.prior.base import NoPrior, Prior
 
-PRIOR_NAMES = ("none", "sd", "tiny")
+PRIOR_NAMES = ("none", "sd", "tiny", "exemplar")
 
 
 def load_prior(name: str, **options) -> Prior:
@@ -16,6 +16,8 @@ def load_prior(name: str, **options) -> Prior:
       weights are missing; never falls back to another prior.
     - 'tiny': ``apap_mi.prior.tiny.TinyPrior(**options)``, the embedded pixel-space DDPM; None options
       are dropped as for 'sd'.
+    - 'exemplar': ``apap_mi.prior.exemplar.ExemplarPrior.load(model or the shipped set, **options)``, the exact
+      denoiser of the shipped training renders; ``model`` is another exemplar folder.
     """
     given = {k: v for k, v in options.items() if v is not None}
     if name == "none":
@@ -35,4 +37,10 @@ def load_prior(name: str, **options) -> Prior:
                 "use --prior sd (Stable Diffusion weights needed) or --prior none"
             ) from exc
         return TinyPrior(**given)
+    if name == "exemplar":
+        from apap_mi.prior.exemplar import ExemplarPrior, default_exemplar_dir
+
+        model = given.pop("model", None)
+        allowed = {k: given[k] for k in ("category", "sds", "device", "object_name") if k in given}
+        return ExemplarPrior.load(model if model is not None else default_exemplar_dir(), **allowed)
     raise ValueError(f"unknown prior {name!r}: choose one of {PRIOR_NAMES}")
