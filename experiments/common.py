@@ -215,6 +215,18 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("exemplar_sds_nogate", "Exemplar prior (SDS, no gate)",
            exemplars="experiments/runs/exemplar/set1000",
            overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
+    # ... with a local Gaussian of the 16 exemplars nearest to each image (manifold Parzen windows) in place of the
+    # exemplars themselves: a shape between exemplars along the family's variation is a likely one.
+    Method("exemplar_k16_sds_nogate", "Exemplar prior (k 16, SDS, no gate)",
+           exemplars="experiments/runs/exemplar/set1000k16",
+           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
+    Method("exemplar_k16_dds_nogate", "Exemplar prior (k 16, DDS, no gate)",
+           exemplars="experiments/runs/exemplar/set1000k16",
+           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
+    Method("exemplar_k16_sds_framed_nogate", "Exemplar prior (k 16, SDS, framed, no gate)",
+           exemplars="experiments/runs/exemplar/set1000k16",
+           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False),
+                      ("sds_frame", "shape")) + _RUN_SECOND),
     # ... with each render the prior scores framed around the deformed shape's own unit box (sds_frame 'shape'), as
     # the priors' training renders are: the prior then judges the shape's proportions, not its size in the source's frame.
     Method("exemplar_sds_framed_nogate", "Exemplar prior (SDS, framed, no gate)",

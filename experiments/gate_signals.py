@@ -72,9 +72,9 @@ ALPHAS = (0.25, 0.5, 0.75)
 """Fractions of the SecondStage's change at which the partial results are measured."""
 
 
-def gate_setup(folder: Path, baseline: str, model: str | None):
-    """The edit of a run folder, the baseline's result V_h, and the embedded prior (``model``: its weights
-    folder, None: shipped) with the default's renderer for that edit."""
+def gate_setup(folder: Path, baseline: str, model: str | None, prior_name: str = "tiny"):
+    """The edit of a run folder, the baseline's result V_h, and the embedded prior ``prior_name`` ('tiny' or
+    'exemplar'; ``model``: its folder, None: shipped) with the default's renderer for that edit."""
     from apap_mi.config import DeformConfig
     from apap_mi.deform import build_renderers, configured_prior
 
@@ -85,7 +85,7 @@ def gate_setup(folder: Path, baseline: str, model: str | None):
     Vh = common.load_result(folder.parent, folder.name, baseline)
     if Vh is None:
         raise SystemExit(f"error: {folder / baseline} has no result.npz: finish that batch first")
-    config = DeformConfig(prior="tiny", model=model, object_name=inst.object_name).resolved(inst.source, inst.edit)
+    config = DeformConfig(prior=prior_name, model=model, object_name=inst.object_name).resolved(inst.source, inst.edit)
     prior = configured_prior(config)
     config = config.resolved(inst.source, inst.edit, prior)
     renderer, _ = build_renderers(inst.source, config, pictures_needed=False)
@@ -102,9 +102,9 @@ def gap(V0: np.ndarray, Vh: np.ndarray, renderer, prior, device) -> float:
     return prior_gate(e0, eh, 0.0).gap
 
 
-def edit_gap(folder: Path, baseline: str, model: str | None) -> float:
+def edit_gap(folder: Path, baseline: str, model: str | None, prior_name: str = "tiny") -> float:
     """:func:`gap` for the edit of a run folder, V_h being the baseline's result there."""
-    inst, Vh, prior, renderer, device = gate_setup(folder, baseline, model)
+    inst, Vh, prior, renderer, device = gate_setup(folder, baseline, model, prior_name)
     return gap(inst.source.V, Vh, renderer, prior, device)
 
 

@@ -61,6 +61,8 @@ def parse(argv):
                    help="compute each edit's gap with the batch's prior weights (the gate's own error on the L_h only "
                    "result and the source: gate_signals.edit_gap) where the batch has no gated runs, e.g. for new "
                    "weights; the check against gated runs is then not made")
+    p.add_argument("--prior", choices=("tiny", "exemplar"), default="tiny",
+                   help="the embedded prior whose gaps --gaps-from-prior computes (default: the DDPM)")
     p.add_argument("--gated", default="ours_dds_1draw", help="the method with the gate (gives the gaps)")
     p.add_argument("--ungated", default="ours_dds_1draw_nogate", help="the same settings without it")
     p.add_argument("--baseline", default="lh_only")
@@ -145,8 +147,8 @@ def run(args):
         if args.gaps_from_prior:
             from experiments.gate_signals import edit_gap
 
-            model = batch["settings"].get("model")
-            gap_of = lambda folder, model=model: edit_gap(folder, args.baseline, model)  # noqa: E731
+            model = batch["settings"].get("model") if args.prior == "tiny" else None
+            gap_of = lambda folder, model=model: edit_gap(folder, args.baseline, model, args.prior)  # noqa: E731
         found, diff = batch_edits(batch, args.gated, args.ungated, args.baseline, args.gap_runs, gap_of)
         edits, runs = edits + found, runs + [batch["runs"]]
         check = None if diff is None or check is None else max(check, diff)
@@ -154,7 +156,7 @@ def run(args):
         needs = f"{args.ungated} and {args.baseline}" + ("" if args.gaps_from_prior else f" and a gated run ({args.gated})")
         raise SystemExit(f"error: no edit of {', '.join(map(str, args.batch))} has {needs}")
     data = {"settings": {"batch": [str(b) for b in args.batch], "runs": runs, "gap_runs": args.gap_runs and str(args.gap_runs),
-                         "gaps_from_prior": args.gaps_from_prior,
+                         "gaps_from_prior": args.gaps_from_prior, "prior": args.prior,
                          "name": args.name, "gated": args.gated, "ungated": args.ungated,
                          "baseline": args.baseline, "thresholds": args.thresholds, "current": args.current},
             "check_max_vertex_difference": check, "edits": edits,

@@ -57,6 +57,7 @@ def parse(argv):
                    "embedded DDPM")
     p.add_argument("--bandwidth", type=float, default=None, help="the exemplar prior's kernel width h (default: its own)")
     p.add_argument("--exemplar-size", type=int, default=None, help="the exemplar prior's working size (default: its own)")
+    p.add_argument("--neighbours", type=int, default=None, help="the exemplar prior's k (default: its own)")
     p.add_argument("--name", default="prior_images")
     p.add_argument("--runs", type=Path, default=common.RUNS)
     p.add_argument("--out", type=Path, default=common.RESULTS)
@@ -99,7 +100,8 @@ def exemplar_prior(args, category):
     from apap_mi.prior.exemplar import ExemplarPrior, read_exemplar_config
 
     config = read_exemplar_config(args.exemplars)
-    changes = {k: v for k, v in (("bandwidth", args.bandwidth), ("image_size", args.exemplar_size)) if v is not None}
+    changes = {k: v for k, v in (("bandwidth", args.bandwidth), ("image_size", args.exemplar_size),
+                                                     ("neighbours", args.neighbours)) if v is not None}
     return ExemplarPrior.load(args.exemplars, object_name=category, config=dataclasses.replace(config, **changes))
 
 

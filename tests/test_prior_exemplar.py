@@ -144,3 +144,57 @@ def test_framed_puts_a_shape_in_its_unit_box_and_holds_the_box_in_the_gradient()
     box = (moved.detach().max(0).values - moved.detach().min(0).values).max()
     assert torch.allclose(moved.grad[:, 1], torch.full((20,), 1 / float(box), dtype=torch.float64))
     assert torch.count_nonzero(moved.grad[:, [0, 2]]) == 0
+
+
+def test_the_shipped_set_knows_the_synth_families():
+    from apap_mi.prior.exemplar import exemplar_categories
+    from apap_mi.prior.factory import load_prior
+    from apap_mi.synth import CATEGORIES
+
+    assert set(exemplar_categories()) == set(CATEGORIES)
+    prior = load_prior("exemplar", object_name="a tall floor lamp", device="cpu", model=None)
+    assert prior.category == "floor_lamp" and prior.knows_object and not prior.supports_finetune
+
+
+def test_deform_with_the_exemplar_prior_from_the_command_line(tmp_path):
+    """`apap-mi deform --prior exemplar --sds-frame shape` as a user types it: a SecondStage runs, the report names
+    the prior and the framing; a framing that does not exist stops with argparse's choices."""
+    import json
+    import subprocess
+    import sys
+
+    from apap_mi.commands.demo import sample_dir
+
+    sample = sample_dir()
+    base = [sys.executable, "-m", "apap_mi.cli", "deform", str(sample / "mesh.obj"), "--edit", str(sample / "edit.json"),
+            "--prior", "exemplar", "--iters-first", "20", "--iters-second", "5", "--spp", "1"]
+    run = subprocess.run(base + ["--sds-frame", "shape", "--out", str(tmp_path / "run")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    text = json.dumps(report)
+    assert '"exemplar"' in text and '"shape"' in text
+    assert "SDS" in run.stderr and "Traceback" not in run.stderr
+    bad = subprocess.run(base + ["--sds-frame", "box", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "invalid choice: 'box'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_local_gaussian_keeps_a_shape_between_exemplars_and_removes_what_is_across_them():
+    """Exemplars on a line (uniform grey levels 0.1 .. 0.9, fully covered): an image between two of them is a likely
+    one for the local Gaussian of its nearest (neighbours 4) and stays, where the bare exemplars (neighbours 0) snap it
+    to the nearer one; a pattern across the line is removed by both."""
+    levels = np.linspace(0.1, 0.9, 9)
+    images = np.stack([np.full((S, S, 3), round(255 * v), np.uint8) for v in levels])
+    masks = np.full((9, S, S), 255, np.uint8)
+    labels = np.zeros(9, np.int64)
+    checker = torch.tensor([[(-1.0) ** (i + j) for j in range(S)] for i in range(S)]).expand(1, 3, S, S)
+    between = torch.full((1, 3, S, S), 2 * 0.55 - 1)  # model space, halfway between 0.5 and 0.6
+    t = torch.tensor([20])
+    means = {}
+    for k in (0, 4):
+        prior = ExemplarPrior(images, masks, labels, ("grey",), ExemplarConfig(image_size=S, neighbours=k), category="grey")
+        a = prior.alphas_cumprod[t]
+        for name, x0 in (("between", between), ("across", between + 0.1 * checker)):
+            means[k, name] = prior.posterior_mean(a.sqrt() * x0, a, torch.tensor([0]))  # the noiseless x_t
+    assert (means[4, "between"] - between).abs().max() < 0.01
+    assert (means[0, "between"] - between).abs().max() > 0.09  # snapped to a grey level 0.05 away (x2 in model space)
+    assert (means[4, "across"] - between).abs().max() < 0.01

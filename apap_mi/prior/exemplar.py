@@ -51,6 +51,11 @@ class ExemplarConfig:
     """Square resolution the denoiser works at; exemplars and renders are resized to it (antialiased)."""
     bandwidth: float = 0.0
     """h: width of the Gaussian kernel that smooths the exemplars, in model-space units ([-1, 1] pixels)."""
+    neighbours: int = 0
+    """k: 0 -> the posterior mean of the exemplars themselves (the module docstring), which at low noise is the
+    nearest exemplar; k >= 2 -> that of a Gaussian fitted to the k exemplars nearest to the image (each over its
+    best background), a local linear model of the family around it (manifold Parzen windows, Vincent and
+    Bengio 2003): a shape between exemplars, along the family's own variation, is then a likely one."""
     num_train_timesteps: int = 1000
     """T of the noise schedule (the embedded DDPM's, so SDS's timestep settings mean the same)."""
     beta_schedule: str = "squaredcos_cap_v2"
@@ -168,14 +173,33 @@ class ExemplarPrior(TinyPrior):
         resid = (rr - rn * rn / nn_[None, :, None]).sum(-1)  # (B, K)
         # the flat prior on b integrates to (2 pi var / (4 ||n||^2))^(3/2): a larger background is less certain
         logw = -resid / (2 * var[:, None]) - 1.5 * torch.log(nn_)[None] + log_prior[None]
-        w = torch.softmax(logw, dim=1)  # (B, K)
         b = (rn / (2 * nn_[None, :, None])).clamp(0.0, 1.0)  # (B, K, 3) mean background per exemplar, in [0, 1]
+        if self.exemplar.neighbours >= 2:
+            return self._local_gaussian_mean(Y, var, logw, b, U, Nn).view_as(y)
+        w = torch.softmax(logw, dim=1)  # (B, K)
         x0 = (w @ U.flatten(1)).view_as(Y) + 2 * torch.bmm((w[..., None] * b).transpose(1, 2), Nn[None].expand(len(Y), -1, -1))
         h2 = self.exemplar.bandwidth ** 2
         if h2 > 0:  # each smoothed exemplar's posterior mean moves towards y by h^2 / (sigma^2 + h^2)
             s = (h2 / var).view(-1, 1, 1)
             x0 = (1 - s) * x0 + s * Y
         return x0.view_as(y)
+
+    def _local_gaussian_mean(self, Y, var, logw, b, U, Nn) -> torch.Tensor:
+        """E[x_0 | y] (B, 3, P) under N(mu, C), mu and C the mean and covariance of the k exemplars of largest
+        posterior weight ``logw`` (B, K), each over its background ``b`` (B, K, 3): mu + C (C + var I)^-1 (y - mu),
+        through the SVD of the k centred exemplars (C has rank k - 1)."""
+        k = min(self.exemplar.neighbours, U.shape[0])
+        idx = logw.topk(k, dim=1).indices  # (B, k)
+        out = []
+        for i in range(len(Y)):
+            X = U[idx[i]] + 2 * b[i, idx[i]][:, :, None] * Nn[idx[i]][:, None, :]  # (k, 3, P)
+            X = X.flatten(1)
+            mu = X.mean(0)
+            _, S, Vh = torch.linalg.svd(X - mu, full_matrices=False)
+            lam = S * S / k  # eigenvalues of C
+            r = Y[i].flatten() - mu
+            out.append(mu + Vh.T @ (lam / (lam + var[i]) * (Vh @ r)))
+        return torch.stack(out).view_as(Y)
 
     def _guided(self, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """The SDS noise prediction: the category's exact posterior (no unconditional term) unless
