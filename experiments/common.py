@@ -227,6 +227,12 @@ METHODS: dict[str, Method] = {m.key: m for m in (
            exemplars="experiments/runs/exemplar/set1000k16",
            overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False),
                       ("sds_frame", "shape")) + _RUN_SECOND),
+    # ... with t at most 0.25 instead of 0.5: at low noise the local Gaussian keeps what lies along the family's
+    # variation and removes what lies across it; at higher noise it also pulls towards its neighbours' mean proportions.
+    Method("exemplar_k16_sds_framed_t025_nogate", "Exemplar prior (k 16, SDS, framed, t ≤ 0.25, no gate)",
+           exemplars="experiments/runs/exemplar/set1000k16",
+           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False),
+                      ("sds_frame", "shape"), ("sds_t_max", 0.25)) + _RUN_SECOND),
     # ... with each render the prior scores framed around the deformed shape's own unit box (sds_frame 'shape'), as
     # the priors' training renders are: the prior then judges the shape's proportions, not its size in the source's frame.
     Method("exemplar_sds_framed_nogate", "Exemplar prior (SDS, framed, no gate)",
@@ -323,6 +329,14 @@ class RunSettings:
                     f"error: no embedded prior weights at {path}; train them with `apap-mi train-prior`, "
                     "pass --model DIR, or use --prior none (L_h only) to try the scripts")
             return hashlib.sha1(path.read_bytes()).hexdigest()[:10]
+        if self.prior == "exemplar":
+            from apap_mi.prior.exemplar import CONFIG_FILE, EXEMPLARS_FILE, default_exemplar_dir
+
+            folder = Path(self.model) if self.model else default_exemplar_dir()
+            if not (folder / EXEMPLARS_FILE).is_file():
+                raise SystemExit(f"error: no exemplar set at {folder}; build one with experiments/exemplar_prior.py")
+            config = (folder / CONFIG_FILE).read_bytes() if (folder / CONFIG_FILE).is_file() else b""
+            return hashlib.sha1((folder / EXEMPLARS_FILE).read_bytes() + config).hexdigest()[:10]
         if self.prior == "sd":
             if not self.model:
                 raise SystemExit("error: --prior sd needs --model PATH (a local Stable Diffusion 2.1-base folder)")
@@ -348,7 +362,7 @@ def add_settings_arguments(p: argparse.ArgumentParser, quick: dict) -> None:
     ``quick`` holds the reduced values."""
     d = RunSettings()
     g = p.add_argument_group("Alg. 1 settings (default: the paper's; --quick: reduced)")
-    g.add_argument("--prior", choices=("tiny", "sd", "none"), default=d.prior,
+    g.add_argument("--prior", choices=("tiny", "exemplar", "sd", "none"), default=d.prior,
                    help="image prior (default: the embedded 'tiny'); 'none' only tests the machinery")
     g.add_argument("--model", help="prior weights: SD folder for --prior sd, train-prior folder for tiny")
     g.add_argument("--iters-first", type=int, help=f"M (default {d.iters_first}; --quick {quick['iters_first']})")
