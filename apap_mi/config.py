@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from apap_mi.errors import ConfigError
-from apap_mi.options import INITS, LOOKS, OPTIMIZERS, PRIORS, SDS_FRAMES, SDS_VARIANTS, STAGES
+from apap_mi.options import DEFAULT_PRIOR, INITS, LOOKS, OPTIMIZERS, PRIORS, SDS_FRAMES, SDS_VARIANTS, STAGES
 from apap_mi.presets import FIELDS as PRESET_FIELDS
 from apap_mi.presets import LORA_BACKGROUNDS, LORA_SCOPES, PRESET_NAMES, RIGS, default_preset, names_for, preset
 
@@ -41,9 +41,11 @@ class DeformConfig:
     """Settings of Alg. 1. Defaults are the paper's (supplementary Sec. B) unless stated; a field that is
     None by default and "from the preset" is filled by :meth:`resolved` from :mod:`apap_mi.presets`."""
 
-    prior: str = "tiny"
-    """Image prior for L_SDS: 'tiny' (embedded DDPM shipped with the package), 'sd' (Stable Diffusion
-    2.1-base + LoRA, the paper's) or 'none' (L_h only: the SecondStage is skipped)."""
+    prior: str = DEFAULT_PRIOR
+    """Image prior for L_SDS: 'tiny' (embedded DDPM shipped with the package), 'exemplar' (the embedded exemplar
+    prior: the exact denoiser of the renders shipped with the package, ``apap_mi.prior.exemplar``), 'sd' (Stable
+    Diffusion 2.1-base + LoRA, the paper's) or 'none' (L_h only: the SecondStage is skipped); the default is
+    ``apap_mi.options.DEFAULT_PRIOR``."""
     preset: str | None = None
     """Named set of defaults (apap_mi.presets) that fills every field left None: 'paper' (the
     supplementary's settings), 'official-code' (what the released APAP code runs, where it differs

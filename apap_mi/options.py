@@ -3,6 +3,8 @@
 PRIORS = ("tiny", "exemplar", "sd", "none")
 """Image priors: the embedded DDPM, the embedded exemplar prior (the exact denoiser of its training renders,
 ``apap_mi.prior.exemplar``), Stable Diffusion 2.1-base + LoRA, or none (L_h only)."""
+DEFAULT_PRIOR = "exemplar"
+"""The prior a run gets when none is named (``DeformConfig.prior``, ``apap-mi demo``)."""
 EMBEDDED_PRIORS = ("tiny", "exemplar")
 """The priors shipped in the package, which know the APAP-Synth categories by name."""
 INITS = ("lh", "arap", "poisson", "transforms", "transforms_poisson")

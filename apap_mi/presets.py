@@ -144,12 +144,15 @@ _EMBEDDED_SOURCE = ("paper's schedule; SecondStage chosen on APAP-Synth validati
                     "sds_strength.md, levers_validation.md, gate_validation.md, validation_dds.md, validation_3d.md); trust "
                     "region: the IoU bar of outside_family.md")
 
-# The exemplar prior's SecondStage in 2D: the embedded DDPM's (DDS, one draw, uniform Adam at lr 1e-3, smoothing, the
-# skip for unknown objects and the trust region) without its gate, whose threshold was set for the DDPM's denoising
-# error (experiments/results/validation_exemplar.md).
-_EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0)
-_EXEMPLAR_SOURCE = ("the embedded preset's SecondStage, chosen on APAP-Synth validation edits with the exemplar prior "
-                    "(experiments/results/validation_exemplar.md)")
+# The exemplar prior's SecondStage in 2D: the embedded DDPM's (uniform Adam at lr 1e-3, t <= 0.5, smoothing, the skip
+# for unknown objects and the trust region) with the paper's SDS (one draw) in place of DDS, each render framed in the
+# deformed shape's own unit box as the exemplars are, and no gate (its threshold was set for the DDPM's denoising error,
+# and the exemplar prior's gap is large on every edit: gate_exemplar_sds.md). On 12 validation edits with the shipped
+# set's local Gaussian of 16 neighbours: better than L_h only on 8 by Chamfer and 10 by the family distance
+# (validation_exemplar_k16.md; t <= 0.25 tied it on the sum, 7 + 11, and t 0.5 stayed: validation_exemplar_k16_t025.md).
+_EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0, sds_variant="sds", sds_draws=1, sds_frame="shape")
+_EXEMPLAR_SOURCE = ("the embedded preset's SecondStage with SDS and framing, chosen on APAP-Synth validation edits with "
+                    "the exemplar prior (experiments/results/validation_exemplar_k16.md)")
 
 PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "sd", "2d"): Preset(resolution=512, **_PAPER_2D),

@@ -596,6 +596,8 @@ STORED_TABLES = [  # (script, results stem, the flags of the command that wrote 
     _validation_2d("validation_exemplar", "exemplar_dds_nogate", "exemplar_sds_nogate", "lh_only", edits=12),
     _validation_2d("validation_exemplar_k16", "exemplar_k16_sds_nogate", "exemplar_k16_sds_framed_nogate", "lh_only",
                    edits=12),
+    _validation_2d("validation_exemplar_k16_t025", "exemplar_k16_sds_framed_t025_nogate", "lh_only", edits=12),
+    ("gate_threshold", "gate_exemplar_sds", ["--name", "gate_exemplar_sds"], (".md", ".json")),
     ("prior_images", "prior_images_exemplar", ["--edits-2d", "12"], (".md", ".json")),
     ("prior_images", "prior_images_exemplar_k16", ["--edits-2d", "12"], (".md", ".json")),
     ("prior_scaling", "prior_scaling", [], (".md", ".json")),

@@ -18,10 +18,12 @@ def sample_dir() -> Path:
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="run the main job on the shipped sample", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--prior", choices=("tiny", "none"), default="tiny", help="default: the embedded prior")
+    from apap_mi.options import DEFAULT_PRIOR, EMBEDDED_PRIORS
     from apap_mi.presets import preset
 
-    sample = preset("tiny", "2d")  # the sample is a 2D mesh
+    p.add_argument("--prior", choices=(*EMBEDDED_PRIORS, "none"), default=DEFAULT_PRIOR,
+                   help=f"default: {DEFAULT_PRIOR}, the default prior of `apap-mi deform`")
+    sample = preset(DEFAULT_PRIOR, "2d")  # the sample is a 2D mesh
     p.add_argument("--iters-first", type=int, help=f"M (preset: {sample.iters_first})")
     p.add_argument("--iters-second", type=int, help=f"N (preset: {sample.iters_second})")
     p.add_argument("--lora-steps", type=int, help=f"LoRA steps (preset: {sample.lora_steps})")
