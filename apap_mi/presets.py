@@ -174,6 +174,8 @@ PRESETS: dict[tuple[str, str, str], Preset] = {
     ("official-code", "sd", "3d"): Preset(resolution=512, source=_OFFICIAL_SOURCE, **_OFFICIAL_ALL),
     ("official-code", "tiny", "2d"): Preset(resolution=None, source=_TINY_OFFICIAL, **_OFFICIAL_ALL),
     ("official-code", "tiny", "3d"): Preset(resolution=None, source=_TINY_OFFICIAL, **_OFFICIAL_ALL),
+    ("official-code", "exemplar", "2d"): Preset(resolution=None, source=_TINY_OFFICIAL, **_OFFICIAL_ALL),
+    ("official-code", "exemplar", "3d"): Preset(resolution=None, source=_TINY_OFFICIAL, **_OFFICIAL_ALL),
     ("official-code", "none", "2d"): Preset(resolution=256, source="the released code's FirstStage", **_OFFICIAL_ALL),
     ("official-code", "none", "3d"): Preset(resolution=256, source="the released code's FirstStage", **_OFFICIAL_ALL),
 }

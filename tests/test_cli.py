@@ -67,15 +67,15 @@ def test_deform_piped_to_a_file_writes_a_few_progress_lines(tmp_path):
 
 @pytest.mark.parametrize("iters_first, runs", [(5, False), (300, True)])
 def test_demo_says_what_the_gate_decided(tmp_path, iters_first, runs):
-    """As a user types it (few SecondStage iterations): the demo writes both results and says whether the
-    prior's gate let the SecondStage run (its gap on stdout) or skipped it (a warning), as report.json
-    records. After 5 L_h iterations the table has hardly moved, so the prior sees nothing to correct; after
-    the preset's 300 its top is tilted and the SecondStage runs."""
+    """As a user types it (few SecondStage iterations): the demo with the embedded DDPM (whose preset has the gate)
+    writes both results and says whether the prior's gate let the SecondStage run (its gap on stdout) or skipped it
+    (a warning), as report.json records. After 5 L_h iterations the table has hardly moved, so the prior sees
+    nothing to correct; after the preset's 300 its top is tilted and the SecondStage runs."""
     import json
 
     out = tmp_path / "demo"
     args = [sys.executable, "-m", "apap_mi.cli", "demo", "--out", str(out), "--iters-first", str(iters_first),
-            "--iters-second", "2", "--lora-steps", "0"]
+            "--iters-second", "2", "--lora-steps", "0", "--prior", "tiny"]
     run = subprocess.run(args, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-3000:]
     assert (out / "deformed.obj").is_file() and (out / "arap" / "deformed.obj").is_file()
@@ -86,3 +86,20 @@ def test_demo_says_what_the_gate_decided(tmp_path, iters_first, runs):
         assert len(ran) == 1 and f"{gate['gap']:+.1%}" in ran[0], run.stdout
     else:
         assert not ran and "SecondStage was skipped" in run.stderr, run.stderr[-3000:]
+
+
+def test_demo_runs_the_default_prior_s_second_stage(tmp_path):
+    """`apap-mi demo` as a user types it, with the default prior (the exemplar prior, no gate): the SecondStage runs
+    and report.json names the prior and its framed renders."""
+    import json
+
+    out = tmp_path / "demo"
+    args = [sys.executable, "-m", "apap_mi.cli", "demo", "--out", str(out), "--iters-first", "50", "--iters-second", "3"]
+    run = subprocess.run(args, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    assert "prior 'exemplar'" in run.stdout
+    assert report["prior"] == "exemplar" and report["config"]["sds_frame"] == "shape"
+    assert report["iterations"] == {"first": 50, "second": 3} and report["safeguards"]["gate"] is None
+    assert report["final_losses"]["L_sds"] is not None
+    assert (out / "arap" / "deformed.obj").is_file()

@@ -49,7 +49,8 @@ def test_every_prior_has_a_default_preset_in_the_table():
     for prior, name in DEFAULT_PRESET.items():
         assert preset(prior, "2d") is PRESETS[(name, prior, "2d")]
     shared = {(n, p, d) for n in ("paper", "official-code") for p in DEFAULT_PRESET for d in ("2d", "3d")}
-    assert set(PRESETS) == shared | {("embedded", "tiny", d) for d in ("2d", "3d")}  # the embedded prior's own
+    embedded = {("embedded", p, d) for p in ("tiny", "exemplar") for d in ("2d", "3d")}  # the embedded priors' own
+    assert set(PRESETS) == shared | embedded
 
 
 def test_embedded_preset_is_the_papers_schedule_with_its_own_second_stage():
