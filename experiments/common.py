@@ -87,7 +87,9 @@ class Method:
     """The working size (px) at which the ceiling compares the renders; None: the embedded prior's."""
     exemplars: str | None = None
     """Alg. 1 with the exemplar prior of this folder (relative to the repository; :mod:`apap_mi.prior.exemplar`)
-    in place of the embedded DDPM, with the embedded preset's settings."""
+    in place of the embedded DDPM, with the embedded DDPM's preset and ``overrides``."""
+    exemplar_neighbours: int | None = None
+    """The exemplar prior's k (``ExemplarConfig.neighbours``); None: the folder's own."""
     overrides: tuple[tuple[str, object], ...] = ()
     """DeformConfig fields set for this method (the ablation switch)."""
 
@@ -108,6 +110,13 @@ _DDS_ONE_DRAW = (("sds_variant", "dds"), ("sds_draws", 1))
 
 _V1 = (("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0)) + _RUN_SECOND + _SDS
 """The embedded preset's SecondStage before uniform Adam, the gate and, in 3D, the skip (v1)."""
+
+_EXEMPLARS = "apap_mi/data/exemplar_prior"
+"""The shipped exemplar set (the runs of validation_exemplar*.md used a copy of it in experiments/runs/exemplar)."""
+_EXEMPLAR_RUN = (("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND
+"""No gate (its threshold is the DDPM's) and no LoRA (the exemplar prior has no instance adaptation)."""
+_EXEMPLAR_SDS = (("sds_variant", "sds"), ("sds_draws", 1)) + _EXEMPLAR_RUN
+"""The paper's SDS with one draw, no gate, no LoRA."""
 
 METHODS: dict[str, Method] = {m.key: m for m in (
     Method("arap", "ARAP", arap=True),
@@ -207,43 +216,30 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # ... comparing at 16 px instead of 48: a prior that would know only the coarse shape, but know it right.
     Method("oracle_intended_16", "Ceiling at 16 px", oracle=True, oracle_size=16,
            overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False))),
-    # The exemplar prior (apap_mi/prior/exemplar.py): the exact denoiser of renders of the training seeds in place of
-    # the embedded DDPM, with the 2D default's SecondStage (DDS, one draw) or the paper's SDS; no gate, no LoRA.
-    Method("exemplar_dds_nogate", "Exemplar prior (DDS, no gate)",
-           exemplars="experiments/runs/exemplar/set1000",
-           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
-    Method("exemplar_sds_nogate", "Exemplar prior (SDS, no gate)",
-           exemplars="experiments/runs/exemplar/set1000",
-           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
-    # ... with a local Gaussian of the 16 exemplars nearest to each image (manifold Parzen windows) in place of the
-    # exemplars themselves: a shape between exemplars along the family's variation is a likely one.
-    Method("exemplar_k16_sds_nogate", "Exemplar prior (k 16, SDS, no gate)",
-           exemplars="experiments/runs/exemplar/set1000k16",
-           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
-    Method("exemplar_k16_dds_nogate", "Exemplar prior (k 16, DDS, no gate)",
-           exemplars="experiments/runs/exemplar/set1000k16",
-           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND),
-    Method("exemplar_k16_sds_framed_nogate", "Exemplar prior (k 16, SDS, framed, no gate)",
-           exemplars="experiments/runs/exemplar/set1000k16",
-           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False),
-                      ("sds_frame", "shape")) + _RUN_SECOND),
+    # The exemplar prior (apap_mi/prior/exemplar.py, the shipped set): the exact denoiser of renders of the training seeds
+    # in place of the embedded DDPM, with the 2D default's SecondStage (DDS, one draw) or the paper's SDS; no gate, no
+    # LoRA; k 0 (the exemplars themselves) or 16 (a local Gaussian of the 16 nearest, manifold Parzen windows: a shape
+    # between exemplars along the family's variation is a likely one; the shipped setting).
+    Method("exemplar_dds_nogate", "Exemplar prior (DDS, no gate)", exemplars=_EXEMPLARS, exemplar_neighbours=0,
+           overrides=_DDS_ONE_DRAW + _EXEMPLAR_RUN),
+    Method("exemplar_sds_nogate", "Exemplar prior (SDS, no gate)", exemplars=_EXEMPLARS, exemplar_neighbours=0,
+           overrides=_EXEMPLAR_SDS),
+    Method("exemplar_k16_sds_nogate", "Exemplar prior (k 16, SDS, no gate)", exemplars=_EXEMPLARS, exemplar_neighbours=16,
+           overrides=_EXEMPLAR_SDS),
+    # ... with each render the prior scores framed around the deformed shape's own unit box (sds_frame 'shape'), as
+    # the priors' training renders are: the prior then judges the shape's proportions, not its size in the source's frame.
+    Method("exemplar_k16_sds_framed_nogate", "Exemplar prior (k 16, SDS, framed, no gate)", exemplars=_EXEMPLARS,
+           exemplar_neighbours=16, overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"),)),
     # ... with t at most 0.25 instead of 0.5: at low noise the local Gaussian keeps what lies along the family's
     # variation and removes what lies across it; at higher noise it also pulls towards its neighbours' mean proportions.
     Method("exemplar_k16_sds_framed_t025_nogate", "Exemplar prior (k 16, SDS, framed, t ≤ 0.25, no gate)",
-           exemplars="experiments/runs/exemplar/set1000k16",
-           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False),
-                      ("sds_frame", "shape"), ("sds_t_max", 0.25)) + _RUN_SECOND),
-    # ... with each render the prior scores framed around the deformed shape's own unit box (sds_frame 'shape'), as
-    # the priors' training renders are: the prior then judges the shape's proportions, not its size in the source's frame.
-    Method("exemplar_sds_framed_nogate", "Exemplar prior (SDS, framed, no gate)",
-           exemplars="experiments/runs/exemplar/set1000",
-           overrides=(("sds_variant", "sds"), ("sds_draws", 1), ("min_prior_gap", 0.0), ("lora", False),
-                      ("sds_frame", "shape")) + _RUN_SECOND),
-    Method("exemplar_dds_framed_nogate", "Exemplar prior (DDS, framed, no gate)",
-           exemplars="experiments/runs/exemplar/set1000",
-           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("lora", False), ("sds_frame", "shape")) + _RUN_SECOND),
-    Method("ours_dds_framed_nogate", "Ours (DDS, 1 draw, no gate, framed)",
-           overrides=_DDS_ONE_DRAW + (("min_prior_gap", 0.0), ("sds_frame", "shape")) + _RUN_SECOND),
+           exemplars=_EXEMPLARS, exemplar_neighbours=16,
+           overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"), ("sds_t_max", 0.25))),
+    # ... framed with k 0 (run on the first 4 validation edits only, not stored: experiments/README.md)
+    Method("exemplar_sds_framed_nogate", "Exemplar prior (SDS, framed, no gate)", exemplars=_EXEMPLARS,
+           exemplar_neighbours=0, overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"),)),
+    Method("exemplar_dds_framed_nogate", "Exemplar prior (DDS, framed, no gate)", exemplars=_EXEMPLARS,
+           exemplar_neighbours=0, overrides=_DDS_ONE_DRAW + _EXEMPLAR_RUN + (("sds_frame", "shape"),)),
     # ... with the instance LoRA on the ResNet blocks' convolutions too, not only on the attention projections
     # (the embedded prior's only attention works at 6 x 6 pixels, too coarse to learn an instance's thin parts).
     Method("ours_dds_1draw_nogate_res", "Ours (DDS, 1 draw, no gate, LoRA + resnets)",
@@ -728,7 +724,13 @@ def _run_deform(inst: Instance, method: Method, settings: RunSettings, out: Path
     if method.exemplars is not None:
         from apap_mi.prior.exemplar import ExemplarPrior
 
-        prior = ExemplarPrior.load(REPO / method.exemplars, object_name=inst.object_name, device=config.device)
+        from apap_mi.prior.exemplar import read_exemplar_config
+
+        folder = REPO / method.exemplars
+        exemplar = read_exemplar_config(folder)
+        if method.exemplar_neighbours is not None:
+            exemplar = dataclasses.replace(exemplar, neighbours=method.exemplar_neighbours)
+        prior = ExemplarPrior.load(folder, config=exemplar, object_name=inst.object_name, device=config.device)
     try:
         result = deform(inst.source, inst.edit, config, out_dir=out, resume=resume, progress=progress, prior=prior)
     except DeformError:
