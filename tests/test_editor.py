@@ -364,13 +364,14 @@ def test_bad_input_is_shown_in_the_panel_and_the_server_goes_on(app, tmp_path):
 
 def test_command_line_settings_start_the_panel(mesh_file, tmp_path):
     from apap_mi.editor.app import EditorApp
+    from apap_mi.options import DEFAULT_PRIOR
 
     app = EditorApp(mesh_file, out=tmp_path / "ed", port=0,
                     overrides={"prior": "none", "iters_first": 12, "picture_resolution": 32})
     try:
         assert app.inputs["prior"].value == "none" and app.inputs["iters_first"].value == "12"
         assert app.panel_overrides() == {"prior": "none", "iters_first": 12, "picture_resolution": 32}
-        app.inputs["prior"].value = "tiny"  # back to the default: the panel, not the flag, decides
+        app.inputs["prior"].value = DEFAULT_PRIOR  # back to the default: the panel, not the flag, decides
         assert app.panel_overrides() == {"iters_first": 12, "picture_resolution": 32}
     finally:
         app.stop()

@@ -102,12 +102,8 @@ class ExemplarPrior(TinyPrior):
         self.unet = torch.nn.Module()  # no network: the base class's adapter switches find nothing to switch
         self._traces = self._merged = None
         self.category = None
-        u, n = _model_space(images, masks, config.image_size)
-        self._u = torch.cat([u, u.flip(-1)]).to(self.device)  # (2N, 3, S, S): 2 rgb - 1 over black
-        self._n = torch.cat([n, n.flip(-1)]).to(self.device)  # (2N, 1, S, S): 1 - coverage
-        labels = torch.as_tensor(np.asarray(labels), dtype=torch.long)
-        self._labels = torch.cat([labels, labels]).to(self.device)
-        self._log_prior = torch.zeros(len(self._u), device=self.device)
+        self._images, self._masks = np.asarray(images), np.asarray(masks)  # uint8, converted per class on first use
+        self._labels = np.asarray(labels, dtype=np.int64)
         self._cache: dict[int, tuple[torch.Tensor, ...]] = {}
         if category is None and object_name is not None:
             category = match_category(object_name, self.config.categories)
@@ -151,13 +147,16 @@ class ExemplarPrior(TinyPrior):
         return out
 
     def _stats(self, label: int) -> tuple[torch.Tensor, ...]:
-        """The exemplars of class ``label`` (all for the null class) as (U (K, 3, P), N (K, P), prior log-weights
-        (K,), ||n||^2 (K,), ||u_c||^2 (K, 3), <u_c, n> (K, 3)), computed once per class."""
+        """The exemplars of class ``label`` (all for the null class) and their mirror images, at the working size, as
+        (U (K, 3, P): 2 rgb - 1 over black, N (K, P): 1 - coverage, prior log-weights (K,), ||n||^2 (K,), ||u_c||^2
+        (K, 3), <u_c, n> (K, 3)), made at the class's first use."""
         if label not in self._cache:
-            pick = (torch.arange(len(self._u), device=self.device) if label == self.config.null_class
-                    else (self._labels == label).nonzero().view(-1))
-            U, Nn = self._u[pick].flatten(2), self._n[pick].flatten(1)
-            self._cache[label] = (U, Nn, self._log_prior[pick], (Nn * Nn).sum(-1).clamp_min(1e-6),
+            pick = (np.arange(len(self._labels)) if label == self.config.null_class
+                    else np.flatnonzero(self._labels == label))
+            u, n = _model_space(self._images[pick], self._masks[pick], self.image_size)
+            U = torch.cat([u, u.flip(-1)]).flatten(2).to(self.device)  # mirror images count (the DDPM's flips)
+            Nn = torch.cat([n, n.flip(-1)]).flatten(1).to(self.device)
+            self._cache[label] = (U, Nn, torch.zeros(len(U), device=self.device), (Nn * Nn).sum(-1).clamp_min(1e-6),
                                   (U * U).sum(-1), torch.einsum("kcp,kp->kc", U, Nn))
         return self._cache[label]
 
