@@ -193,7 +193,8 @@ class DeformConfig:
     seed: int = 0
     """Seed of every random choice (views, backgrounds, timesteps, noise, render samples)."""
     model: str | None = None
-    """Stable Diffusion model id or local diffusers directory (prior 'sd')."""
+    """Stable Diffusion model id or local diffusers directory (prior 'sd'); a ``train-prior`` folder (prior 'tiny')
+    or an exemplar set's folder (prior 'exemplar'); None: the shipped weights or set of the embedded priors."""
     object_name: str | None = None
     """Object name for the prompt / class of the prior; None -> the mesh's metadata."""
     device: str | None = None

@@ -118,7 +118,7 @@ def test_save_and_load_round_trip(tmp_path):
     assert read_exemplar_config(tmp_path) == config
     prior = ExemplarPrior.load(tmp_path, object_name="a b c")  # the category the name mentions
     assert prior.category == "a" and prior.exemplar == config
-    with pytest.raises(FileNotFoundError, match="save_exemplars"):
+    with pytest.raises(FileNotFoundError, match="holds no exemplars.npz"):
         ExemplarPrior.load(tmp_path / "missing")
 
 
@@ -176,6 +176,11 @@ def test_deform_with_the_exemplar_prior_from_the_command_line(tmp_path):
     assert "SDS" in run.stderr and "Traceback" not in run.stderr
     bad = subprocess.run(base + ["--sds-frame", "box", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert bad.returncode == 2 and "invalid choice: 'box'" in bad.stderr and "Traceback" not in bad.stderr
+    missing = subprocess.run(base + ["--model", str(tmp_path / "nowhere"), "--out", str(tmp_path / "m")],
+                             capture_output=True, text=True)
+    lines = missing.stderr.strip().splitlines()
+    assert missing.returncode == 2 and "Traceback" not in missing.stderr, missing.stderr[-2000:]
+    assert lines[-1].startswith("apap-mi: error: --model") and "holds no exemplars.npz" in lines[-1]
 
 
 def test_local_gaussian_keeps_a_shape_between_exemplars_and_removes_what_is_across_them():

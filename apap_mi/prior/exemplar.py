@@ -35,6 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F_nn
 
+from apap_mi.errors import InputFileError
 from apap_mi.prior.base import SDSConfig
 from apap_mi.prior.tiny import TinyPrior, TinySDSConfig, build_scheduler, match_category
 from apap_mi.prior.tiny_config import TinyPriorConfig
@@ -116,8 +117,8 @@ class ExemplarPrior(TinyPrior):
         ``config`` is given; ``options`` as the constructor's (category, sds, device, object_name)."""
         directory = Path(directory)
         if not (directory / EXEMPLARS_FILE).is_file():
-            raise FileNotFoundError(f"{directory} holds no {EXEMPLARS_FILE}: write one with save_exemplars() "
-                                    "(experiments/exemplar_prior.py build)")
+            raise InputFileError(f"--model {directory} holds no {EXEMPLARS_FILE} (an exemplar set): give a folder "
+                                 "written by experiments/exemplar_prior.py build, or leave --model out for the shipped set")
         config = read_exemplar_config(directory) if config is None else config
         with np.load(directory / EXEMPLARS_FILE) as z:
             return cls(z["images"], z["masks"], z["labels"], tuple(str(c) for c in z["categories"]), config, **options)
