@@ -722,9 +722,7 @@ def _run_deform(inst: Instance, method: Method, settings: RunSettings, out: Path
     resume = (out / "state.pt").is_file() and not is_complete(out)
     prior = oracle_prior(inst, config, settings, method.oracle_size) if method.oracle else None
     if method.exemplars is not None:
-        from apap_mi.prior.exemplar import ExemplarPrior
-
-        from apap_mi.prior.exemplar import read_exemplar_config
+        from apap_mi.prior.exemplar import ExemplarPrior, read_exemplar_config
 
         folder = REPO / method.exemplars
         exemplar = read_exemplar_config(folder)

@@ -2,7 +2,7 @@
 
     python experiments/exemplar_prior.py render --seeds 0 300 --out experiments/runs/exemplar/renders2d_0_300.npz
     python experiments/exemplar_prior.py build --renders experiments/runs/exemplar/renders2d_*.npz \
-        --out experiments/runs/exemplar/set --image-size 32 --bandwidth 0.0
+        --out experiments/runs/exemplar/set --image-size 32 --neighbours 16
 
 ``render`` renders the 2D side view (or the 3D rig's four views) of every family sample of ``--seeds`` (training seeds only,
 :data:`apap_mi.synth.benchmark.TRAIN_SEEDS`, as the embedded DDPM's data) with the DDPM's data renderer
@@ -38,6 +38,8 @@ def parse(argv):
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--image-size", type=int, default=32)
     b.add_argument("--bandwidth", type=float, default=0.0)
+    b.add_argument("--neighbours", type=int, default=0, help="k of the local Gaussian (0: the exemplars themselves; "
+                   "the shipped set: 16)")
     b.add_argument("--kinds", nargs="+", default=["2d"], choices=("2d", "3d"))
     args = p.parse_args(argv)
     if args.command == "render":
@@ -47,8 +49,8 @@ def parse(argv):
         if not (TRAIN_SEEDS.start <= first < stop <= TRAIN_SEEDS.stop):
             p.error(f"--seeds must lie in the training seeds {TRAIN_SEEDS.start}..{TRAIN_SEEDS.stop - 1}, "
                     f"got {first} {stop}")
-    elif args.image_size < 4 or args.bandwidth < 0:
-        p.error("--image-size must be at least 4 and --bandwidth at least 0")
+    elif args.image_size < 4 or args.bandwidth < 0 or args.neighbours < 0:
+        p.error("--image-size must be at least 4, --bandwidth and --neighbours at least 0")
     return args
 
 
@@ -75,7 +77,7 @@ def build(args) -> None:
     images = np.concatenate([s.images[k] for s, k in zip(sets, keep)])
     masks = np.concatenate([s.masks[k] for s, k in zip(sets, keep)])
     labels = np.concatenate([s.labels[k] for s, k in zip(sets, keep)])
-    config = ExemplarConfig(image_size=args.image_size, bandwidth=args.bandwidth)
+    config = ExemplarConfig(image_size=args.image_size, bandwidth=args.bandwidth, neighbours=args.neighbours)
     out = save_exemplars(args.out, images, masks, labels, categories, config)
     counts = ", ".join(f"{c} {int((labels == i).sum())}" for i, c in enumerate(categories))
     print(f"{len(images)} exemplars ({counts}) -> {out}")

@@ -97,13 +97,11 @@ def _prior_knows(config: DeformConfig) -> bool:
 
     if config.prior not in EMBEDDED_PRIORS:
         return True
+    from apap_mi.prior.exemplar import exemplar_categories
     from apap_mi.prior.tiny import categories_of, match_category
 
-    if config.prior == "exemplar":
-        from apap_mi.prior.exemplar import exemplar_categories
-
-        return match_category(config.object_name, exemplar_categories(config.model)) is not None
-    return match_category(config.object_name, categories_of(config.model)) is not None
+    categories = (exemplar_categories if config.prior == "exemplar" else categories_of)(config.model)
+    return match_category(config.object_name, categories) is not None
 
 
 @dataclass

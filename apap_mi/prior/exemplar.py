@@ -76,7 +76,7 @@ class ExemplarPrior(TinyPrior):
     """The closed-form denoiser of a set of renders (module docstring) as an SDS prior.
 
     ``images`` (N, S, S, 3) uint8 renders over black, ``masks`` (N, S, S) uint8 coverage, ``labels`` (N,)
-    category indices into ``categories``. :meth:`load` reads a folder written by :meth:`save`.
+    category indices into ``categories``. :meth:`load` reads a folder written by :func:`save_exemplars`.
     """
 
     name = "exemplar"
@@ -149,21 +149,21 @@ class ExemplarPrior(TinyPrior):
 
     def _stats(self, label: int) -> tuple[torch.Tensor, ...]:
         """The exemplars of class ``label`` (all for the null class) and their mirror images, at the working size, as
-        (U (K, 3, P): 2 rgb - 1 over black, N (K, P): 1 - coverage, prior log-weights (K,), ||n||^2 (K,), ||u_c||^2
-        (K, 3), <u_c, n> (K, 3)), made at the class's first use."""
+        (U (K, 3, P): 2 rgb - 1 over black, N (K, P): 1 - coverage, ||n||^2 (K,), ||u_c||^2 (K, 3), <u_c, n> (K, 3)),
+        made at the class's first use."""
         if label not in self._cache:
             pick = (np.arange(len(self._labels)) if label == self.config.null_class
                     else np.flatnonzero(self._labels == label))
             u, n = _model_space(self._images[pick], self._masks[pick], self.image_size)
             U = torch.cat([u, u.flip(-1)]).flatten(2).to(self.device)  # mirror images count (the DDPM's flips)
             Nn = torch.cat([n, n.flip(-1)]).flatten(1).to(self.device)
-            self._cache[label] = (U, Nn, torch.zeros(len(U), device=self.device), (Nn * Nn).sum(-1).clamp_min(1e-6),
-                                  (U * U).sum(-1), torch.einsum("kcp,kp->kc", U, Nn))
+            self._cache[label] = (U, Nn, (Nn * Nn).sum(-1).clamp_min(1e-6), (U * U).sum(-1),
+                                  torch.einsum("kcp,kp->kc", U, Nn))
         return self._cache[label]
 
     def _mean_of(self, y: torch.Tensor, var: torch.Tensor, label: int) -> torch.Tensor:
         """Posterior mean for model-space images y (B, 3, S, S) at variances var (B,) over the exemplars of ``label``."""
-        U, Nn, log_prior, nn_, uu, un = self._stats(label)
+        U, Nn, nn_, uu, un = self._stats(label)
         Y = y.flatten(2)  # (B, 3, P)
         # per channel c: r = y_c - u_ic; residual after the best background b: ||r||^2 - <r, n_i>^2 / ||n_i||^2
         yu = torch.bmm(Y.transpose(0, 1), U.permute(1, 2, 0)).permute(1, 2, 0)  # (B, K, 3)
@@ -172,7 +172,7 @@ class ExemplarPrior(TinyPrior):
         rn = yn - un[None]
         resid = (rr - rn * rn / nn_[None, :, None]).sum(-1)  # (B, K)
         # the flat prior on b integrates to (2 pi var / (4 ||n||^2))^(3/2): a larger background is less certain
-        logw = -resid / (2 * var[:, None]) - 1.5 * torch.log(nn_)[None] + log_prior[None]
+        logw = -resid / (2 * var[:, None]) - 1.5 * torch.log(nn_)[None]
         b = (rn / (2 * nn_[None, :, None])).clamp(0.0, 1.0)  # (B, K, 3) mean background per exemplar, in [0, 1]
         if self.exemplar.neighbours >= 2:
             return self._local_gaussian_mean(Y, var, logw, b, U, Nn).view_as(y)

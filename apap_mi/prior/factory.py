@@ -40,7 +40,5 @@ def load_prior(name: str, **options) -> Prior:
     if name == "exemplar":
         from apap_mi.prior.exemplar import ExemplarPrior, default_exemplar_dir
 
-        model = given.pop("model", None)
-        allowed = {k: given[k] for k in ("category", "sds", "device", "object_name") if k in given}
-        return ExemplarPrior.load(model if model is not None else default_exemplar_dir(), **allowed)
+        return ExemplarPrior.load(given.pop("model", None) or default_exemplar_dir(), **given)
     raise ValueError(f"unknown prior {name!r}: choose one of {PRIOR_NAMES}")
