@@ -522,6 +522,10 @@ def configured_prior(config: DeformConfig, prior=None):
         from apap_mi.prior.factory import load_prior
 
         prior = load_prior(config.prior, device=config.device, model=config.model, object_name=config.object_name)
+    try:
+        prior = prior.for_rig(config.rig)
+    except ValueError as e:
+        raise DeformError(str(e)) from None
     sds = prior.sds
     if config.sds_t_max is not None or config.sds_t_max_end:
         sds = sds_timesteps(sds, config.sds_t_max, config.sds_t_max_end)

@@ -151,6 +151,11 @@ _EMBEDDED_SOURCE = ("paper's schedule; SecondStage chosen on APAP-Synth validati
 # set's local Gaussian of 16 neighbours: better than L_h only on 8 by Chamfer and 10 by the family distance
 # (validation_exemplar_k16.md; t <= 0.25 tied it on the sum, 7 + 11, and t 0.5 stayed: validation_exemplar_k16_t025.md).
 _EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0, sds_variant="sds", sds_draws=1, sds_frame="shape")
+# In 3D the exemplar prior scores each render against the exemplars of the 3D rig's four views (the shipped set has
+# both rigs; ExemplarPrior.for_rig). Its SecondStage (--no-skip-second-stage) is the 2D one: SDS, one draw, framed.
+# On 8 validation 3D edits it brought every result closer to the family than L_h alone (8 of 8) but farther from
+# the intended shape on 5 of 8 (validation_exemplar_3d.md), so the 3D row still skips it by default.
+_EXEMPLAR_3D = dict(_EMBEDDED_3D, sds_variant="sds", sds_draws=1, sds_frame="shape")
 _EXEMPLAR_SOURCE = ("the embedded preset's SecondStage with SDS and framing, chosen on APAP-Synth validation edits with "
                     "the exemplar prior (experiments/results/validation_exemplar_k16.md)")
 
@@ -166,7 +171,7 @@ PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "exemplar", "2d"): Preset(resolution=None, source=_TINY, **_PAPER_2D),
     ("paper", "exemplar", "3d"): Preset(resolution=None, source=_TINY, **_PAPER_3D),
     ("embedded", "exemplar", "2d"): Preset(resolution=None, source=_EXEMPLAR_SOURCE, **_EXEMPLAR_2D, **_PAPER_2D),
-    ("embedded", "exemplar", "3d"): Preset(resolution=None, source=_EXEMPLAR_SOURCE, **_EMBEDDED_3D, **_PAPER_3D),
+    ("embedded", "exemplar", "3d"): Preset(resolution=None, source=_EXEMPLAR_SOURCE, **_EXEMPLAR_3D, **_PAPER_3D),
     # L_h only: no prior, no SecondStage; 256 px pictures
     ("paper", "none", "2d"): Preset(resolution=256, source="paper's FirstStage", **_PAPER_2D),
     ("paper", "none", "3d"): Preset(resolution=256, source="paper's FirstStage", **_PAPER_3D),

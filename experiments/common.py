@@ -235,6 +235,24 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("exemplar_k16_sds_framed_t025_nogate", "Exemplar prior (k 16, SDS, framed, t ≤ 0.25, no gate)",
            exemplars=_EXEMPLARS, exemplar_neighbours=16,
            overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"), ("sds_t_max", 0.25))),
+    # In 3D: the shipped set's exemplars of the 3D rig's four views (seeds 0-299; ExemplarPrior.for_rig), k 16, the paper's
+    # SDS, framed or not, where the 3D preset skips the SecondStage. The runs of validation_exemplar_3d*.md used a set of
+    # those exemplars alone (experiments/runs/exemplar/set3d_k16: the same renders in the same order).
+    Method("exemplar3d_k16_sds_framed", "Exemplar prior, 3D views (k 16, SDS, framed)", exemplars=_EXEMPLARS,
+           exemplar_neighbours=16, overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"),)),
+    Method("exemplar3d_k16_sds", "Exemplar prior, 3D views (k 16, SDS)", exemplars=_EXEMPLARS,
+           exemplar_neighbours=16, overrides=_EXEMPLAR_SDS),
+    Method("exemplar3d_k16_sds_framed_t025", "Exemplar prior, 3D views (k 16, SDS, framed, t ≤ 0.25)",
+           exemplars=_EXEMPLARS, exemplar_neighbours=16,
+           overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"), ("sds_t_max", 0.25))),
+    # ... the shipped 2D setting (k 16, SDS, framed) with two or four times the uniform-Adam step (lr_second 1e-3): on the
+    # demo the free right foot of the table comes down steadily through the SecondStage, and has not arrived at its end.
+    Method("exemplar_k16_sds_framed_lr2e-3_nogate", "Exemplar prior (k 16, SDS, framed, lr2 2e-3, no gate)",
+           exemplars=_EXEMPLARS, exemplar_neighbours=16,
+           overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"), ("lr_second", 2e-3))),
+    Method("exemplar_k16_sds_framed_lr4e-3_nogate", "Exemplar prior (k 16, SDS, framed, lr2 4e-3, no gate)",
+           exemplars=_EXEMPLARS, exemplar_neighbours=16,
+           overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"), ("lr_second", 4e-3))),
     # ... framed with k 0 (run on the first 4 validation edits only, not stored: experiments/README.md)
     Method("exemplar_sds_framed_nogate", "Exemplar prior (SDS, framed, no gate)", exemplars=_EXEMPLARS,
            exemplar_neighbours=0, overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"),)),

@@ -1,13 +1,16 @@
 """Build the exemplar prior (:mod:`apap_mi.prior.exemplar`) from renders of the prior's training seeds.
 
     python experiments/exemplar_prior.py render --seeds 0 300 --out experiments/runs/exemplar/renders2d_0_300.npz
-    python experiments/exemplar_prior.py build --renders experiments/runs/exemplar/renders2d_*.npz \
+    python experiments/exemplar_prior.py render --seeds 0 300 --kind 3d --out experiments/runs/exemplar/renders3d_0_300.npz
+    python experiments/exemplar_prior.py build --renders experiments/runs/exemplar/renders*.npz --kinds 2d 3d \
         --out experiments/runs/exemplar/set --image-size 32 --neighbours 16
 
 ``render`` renders the 2D side view (or the 3D rig's four views) of every family sample of ``--seeds`` (training seeds only,
 :data:`apap_mi.synth.benchmark.TRAIN_SEEDS`, as the embedded DDPM's data) with the DDPM's data renderer
 (:func:`apap_mi.prior.train_tiny.synth_renderer`) and saves a RenderSet; ``build`` joins RenderSets into an
-exemplar set with its settings.
+exemplar set with its settings, keeping the renders of ``--kinds`` (each exemplar remembers its rig; the prior
+scores a render against the exemplars of the rig it came from). The shipped set's command is in
+``apap_mi/data/exemplar_prior/README.md``.
 """
 
 from __future__ import annotations
@@ -40,7 +43,8 @@ def parse(argv):
     b.add_argument("--bandwidth", type=float, default=0.0)
     b.add_argument("--neighbours", type=int, default=0, help="k of the local Gaussian (0: the exemplars themselves; "
                    "the shipped set: 16)")
-    b.add_argument("--kinds", nargs="+", default=["2d"], choices=("2d", "3d"))
+    b.add_argument("--kinds", nargs="+", default=["2d"], choices=("2d", "3d"),
+                   help="rigs whose renders to keep (default 2d; the shipped set: 2d 3d)")
     args = p.parse_args(argv)
     if args.command == "render":
         from apap_mi.synth.benchmark import TRAIN_SEEDS
@@ -77,10 +81,12 @@ def build(args) -> None:
     images = np.concatenate([s.images[k] for s, k in zip(sets, keep)])
     masks = np.concatenate([s.masks[k] for s, k in zip(sets, keep)])
     labels = np.concatenate([s.labels[k] for s, k in zip(sets, keep)])
+    kinds = np.concatenate([s.kinds[k] for s, k in zip(sets, keep)])
     config = ExemplarConfig(image_size=args.image_size, bandwidth=args.bandwidth, neighbours=args.neighbours)
-    out = save_exemplars(args.out, images, masks, labels, categories, config)
+    out = save_exemplars(args.out, images, masks, labels, categories, config, kinds=kinds)
     counts = ", ".join(f"{c} {int((labels == i).sum())}" for i, c in enumerate(categories))
-    print(f"{len(images)} exemplars ({counts}) -> {out}")
+    per_kind = ", ".join(f"{int((kinds == k).sum())} {k}" for k in np.unique(kinds))
+    print(f"{len(images)} exemplars ({per_kind}; {counts}) -> {out}")
 
 
 def main(argv=None) -> int:

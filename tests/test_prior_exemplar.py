@@ -122,6 +122,28 @@ def test_save_and_load_round_trip(tmp_path):
         ExemplarPrior.load(tmp_path / "missing")
 
 
+def test_each_rig_is_scored_against_the_exemplars_rendered_from_it(tmp_path):
+    """A set with '2d' and '3d' exemplars: for_rig picks the kind (a copy; the 2D rigs share one kind), the posterior
+    mean of a noised '3d' exemplar is that exemplar only under the '3d' kind, the kinds survive save and load, and a
+    rig the set has no renders of is refused with the command that makes them."""
+    images, masks, labels = _exemplars(8)
+    kinds = np.array(["2d"] * 4 + ["3d"] * 4)
+    labels = np.array([0, 0, 1, 1] * 2)
+    save_exemplars(tmp_path, images, masks, labels, ("a", "b"), ExemplarConfig(image_size=S), kinds=kinds)
+    prior = ExemplarPrior.load(tmp_path, category="b")
+    assert prior.kind == "2d" and prior.kinds_present == ("2d", "3d")
+    assert prior.for_rig("2d_far") is prior and prior.for_rig("3d").kind == "3d" and prior.kind == "2d"
+    x0 = _composite(images, masks, 7, [0.2, 0.5, 0.9])  # a '3d' exemplar of 'b'
+    t = torch.tensor([50])
+    a = prior.alphas_cumprod[t]
+    x_t = add_noise(x0, torch.randn(x0.shape, generator=torch.Generator().manual_seed(0)), a)
+    assert (prior.for_rig("3d").posterior_mean(x_t, a, torch.tensor([1])) - x0).abs().max() < 0.05
+    assert (prior.posterior_mean(x_t, a, torch.tensor([1])) - x0).abs().max() > 0.3  # the '2d' squares of 'b' differ
+    flat = ExemplarPrior(images[:4], masks[:4], labels[:4], ("a", "b"), ExemplarConfig(image_size=S))
+    with pytest.raises(ValueError, match="no renders of the '3d' rig.*render --kind 3d.*--kinds 2d 3d"):
+        flat.for_rig("3d")
+
+
 def test_bad_input_is_refused():
     images, masks, labels = _exemplars()
     with pytest.raises(ValueError, match="bandwidth"):
@@ -154,6 +176,7 @@ def test_the_shipped_set_knows_the_synth_families():
     assert set(exemplar_categories()) == set(CATEGORIES)
     prior = load_prior("exemplar", object_name="a tall floor lamp", device="cpu", model=None)
     assert prior.category == "floor_lamp" and prior.knows_object and not prior.supports_finetune
+    assert prior.kinds_present == ("2d", "3d") and prior.kind == "2d" and prior.for_rig("3d").kind == "3d"
 
 
 def test_deform_with_the_exemplar_prior_from_the_command_line(tmp_path):
@@ -181,6 +204,13 @@ def test_deform_with_the_exemplar_prior_from_the_command_line(tmp_path):
     lines = missing.stderr.strip().splitlines()
     assert missing.returncode == 2 and "Traceback" not in missing.stderr, missing.stderr[-2000:]
     assert lines[-1].startswith("apap-mi: error: --model") and "holds no exemplars.npz" in lines[-1]
+    images, masks, labels = _exemplars()  # a set of the 2D rig only, seen through the 3D rig's cameras
+    save_exemplars(tmp_path / "flat", images, masks, labels, ("table", "b"), ExemplarConfig(image_size=S))
+    rig = subprocess.run(base + ["--model", str(tmp_path / "flat"), "--rig", "3d", "--out", str(tmp_path / "r")],
+                         capture_output=True, text=True)
+    lines = rig.stderr.strip().splitlines()
+    assert rig.returncode == 2 and "Traceback" not in rig.stderr, rig.stderr[-2000:]
+    assert "no renders of the '3d' rig" in lines[-1] and "render --kind 3d" in lines[-1]
 
 
 def test_local_gaussian_keeps_a_shape_between_exemplars_and_removes_what_is_across_them():

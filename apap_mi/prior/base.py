@@ -193,6 +193,12 @@ class Prior(abc.ABC):
         unless ``object_name`` (a name the user gave) does."""
         raise NotImplementedError(f"{type(self).__name__} has no adapter to load")
 
+    def for_rig(self, rig: str) -> "Prior":
+        """The prior for renders from camera rig ``rig`` (``apap_mi.presets.RIGS``), which ``deform`` asks for before
+        the SecondStage. A prior that models every view (SD, the embedded DDPM) is itself; the exemplar prior keeps
+        only its exemplars of that rig."""
+        return self
+
     @property
     def has_denoising_error(self) -> bool:
         return type(self).denoising_error is not Prior.denoising_error

@@ -27,6 +27,7 @@ makes the source a fixed point.
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,8 @@ from apap_mi.prior.tiny import TinyPrior, TinySDSConfig, build_scheduler, match_
 from apap_mi.prior.tiny_config import TinyPriorConfig
 
 EXEMPLARS_FILE = "exemplars.npz"
+KINDS = ("2d", "3d")
+"""The rigs an exemplar can be rendered from (the RenderSet's kinds)."""
 CONFIG_FILE = "exemplar_config.json"
 
 
@@ -76,14 +79,18 @@ class ExemplarPrior(TinyPrior):
     """The closed-form denoiser of a set of renders (module docstring) as an SDS prior.
 
     ``images`` (N, S, S, 3) uint8 renders over black, ``masks`` (N, S, S) uint8 coverage, ``labels`` (N,)
-    category indices into ``categories``. :meth:`load` reads a folder written by :func:`save_exemplars`.
+    category indices into ``categories``, ``kinds`` (N,) the camera rig each was rendered from: '2d' (the planar
+    mesh's front view) or '3d' (one of the 3D rig's four views; None: all '2d'). The prior scores a render against
+    the exemplars of one kind, ``kind`` (the first of '2d', '3d' the set has; :meth:`for_rig` picks it for a run).
+    :meth:`load` reads a folder written by :func:`save_exemplars`.
     """
 
     name = "exemplar"
 
     def __init__(self, images: np.ndarray, masks: np.ndarray, labels: np.ndarray, categories: tuple[str, ...],
                  config: ExemplarConfig | None = None, category: str | None = None, sds: SDSConfig | None = None,
-                 device: str | torch.device = "cpu", object_name: str | None = None) -> None:
+                 device: str | torch.device = "cpu", object_name: str | None = None, kinds: np.ndarray | None = None,
+                 kind: str | None = None) -> None:
         config = config if config is not None else ExemplarConfig()
         if config.bandwidth < 0:
             raise ValueError(f"bandwidth must be >= 0, got {config.bandwidth}")
@@ -105,7 +112,14 @@ class ExemplarPrior(TinyPrior):
         self.category = None
         self._images, self._masks = np.asarray(images), np.asarray(masks)  # uint8, converted per class on first use
         self._labels = np.asarray(labels, dtype=np.int64)
-        self._cache: dict[int, tuple[torch.Tensor, ...]] = {}
+        self._kinds = np.full(len(images), "2d") if kinds is None else np.asarray(kinds).astype(str)
+        if len(self._kinds) != len(images) or not set(self._kinds) <= set(KINDS):
+            raise ValueError(f"kinds must give one of {KINDS} per exemplar, got {sorted(set(self._kinds))} for "
+                             f"{len(self._kinds)} of {len(images)}")
+        self.kind = kind if kind is not None else next(k for k in KINDS if k in self._kinds)
+        if self.kind not in self.kinds_present:
+            raise ValueError(self._missing_kind(self.kind))
+        self._cache: dict[tuple[str, int], tuple[torch.Tensor, ...]] = {}  # shared by for_rig's copies
         if category is None and object_name is not None:
             category = match_category(object_name, self.config.categories)
         self.set_category(category)
@@ -121,10 +135,36 @@ class ExemplarPrior(TinyPrior):
                                  "written by experiments/exemplar_prior.py build, or leave --model out for the shipped set")
         config = read_exemplar_config(directory) if config is None else config
         with np.load(directory / EXEMPLARS_FILE) as z:
-            return cls(z["images"], z["masks"], z["labels"], tuple(str(c) for c in z["categories"]), config, **options)
+            kinds = z["kinds"] if "kinds" in z.files else None  # sets written before the 3D views: all 2D
+            return cls(z["images"], z["masks"], z["labels"], tuple(str(c) for c in z["categories"]), config,
+                       kinds=kinds, **options)
 
     def save(self, directory: str | Path, extra: dict | None = None) -> None:
         raise NotImplementedError("write the exemplar set with save_exemplars()")
+
+    # -- which renders -------------------------------------------------------------------------------
+    @property
+    def kinds_present(self) -> tuple[str, ...]:
+        """The rigs the set has exemplars of ('2d', '3d')."""
+        return tuple(k for k in KINDS if k in self._kinds)
+
+    def _missing_kind(self, kind: str) -> str:
+        return (f"this exemplar set has no renders of the {kind!r} rig (it has {', '.join(self.kinds_present)}); "
+                f"render them with experiments/exemplar_prior.py render --kind {kind} and build the set with "
+                f"--kinds {' '.join(sorted(set(self.kinds_present) | {kind}))}")
+
+    def for_rig(self, rig: str) -> "ExemplarPrior":
+        """This prior scoring renders of camera rig ``rig`` against the exemplars rendered from it: the 3D rig's
+        four views ('3d') or the planar mesh's front view ('2d', '2d_far'). A shallow copy (it shares the
+        exemplars) unless the kind is already this one; ValueError if the set has none of that rig."""
+        kind = "3d" if rig == "3d" else "2d"
+        if kind == self.kind:
+            return self
+        if kind not in self.kinds_present:
+            raise ValueError(self._missing_kind(kind))
+        other = copy.copy(self)
+        other.kind = kind
+        return other
 
     # -- the denoiser --------------------------------------------------------------------------------
     def _unet(self, x_t: torch.Tensor, t: torch.Tensor, labels: torch.Tensor, traced: bool = False) -> torch.Tensor:
@@ -151,15 +191,18 @@ class ExemplarPrior(TinyPrior):
         """The exemplars of class ``label`` (all for the null class) and their mirror images, at the working size, as
         (U (K, 3, P): 2 rgb - 1 over black, N (K, P): 1 - coverage, ||n||^2 (K,), ||u_c||^2 (K, 3), <u_c, n> (K, 3)),
         made at the class's first use."""
-        if label not in self._cache:
-            pick = (np.arange(len(self._labels)) if label == self.config.null_class
-                    else np.flatnonzero(self._labels == label))
+        key = (self.kind, label)
+        if key not in self._cache:
+            ours = self._kinds == self.kind
+            pick = np.flatnonzero(ours if label == self.config.null_class else ours & (self._labels == label))
+            if len(pick) == 0:
+                raise ValueError(f"this exemplar set has no {self.kind!r} renders of {self.config.categories[label]!r}")
             u, n = _model_space(self._images[pick], self._masks[pick], self.image_size)
             U = torch.cat([u, u.flip(-1)]).flatten(2).to(self.device)  # mirror images count (the DDPM's flips)
             Nn = torch.cat([n, n.flip(-1)]).flatten(1).to(self.device)
-            self._cache[label] = (U, Nn, (Nn * Nn).sum(-1).clamp_min(1e-6), (U * U).sum(-1),
-                                  torch.einsum("kcp,kp->kc", U, Nn))
-        return self._cache[label]
+            self._cache[key] = (U, Nn, (Nn * Nn).sum(-1).clamp_min(1e-6), (U * U).sum(-1),
+                                torch.einsum("kcp,kp->kc", U, Nn))
+        return self._cache[key]
 
     def _mean_of(self, y: torch.Tensor, var: torch.Tensor, label: int) -> torch.Tensor:
         """Posterior mean for model-space images y (B, 3, S, S) at variances var (B,) over the exemplars of ``label``."""
@@ -252,13 +295,16 @@ def read_exemplar_config(directory: str | Path) -> ExemplarConfig:
 
 
 def save_exemplars(directory: str | Path, images: np.ndarray, masks: np.ndarray, labels: np.ndarray,
-                   categories: tuple[str, ...], config: ExemplarConfig) -> Path:
-    """Write an exemplar set (the layout :meth:`ExemplarPrior.load` reads)."""
+                   categories: tuple[str, ...], config: ExemplarConfig, kinds: np.ndarray | None = None) -> Path:
+    """Write an exemplar set (the layout :meth:`ExemplarPrior.load` reads); ``kinds`` None: all '2d' (and no
+    ``kinds`` array is written, so a 2D set's file is as before)."""
     from dataclasses import asdict
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(directory / EXEMPLARS_FILE, images=images, masks=masks, labels=labels,
-                        categories=np.array(categories))
+    arrays = dict(images=images, masks=masks, labels=labels, categories=np.array(categories))
+    if kinds is not None and set(np.asarray(kinds).astype(str)) != {"2d"}:
+        arrays["kinds"] = np.asarray(kinds).astype("U2")
+    np.savez_compressed(directory / EXEMPLARS_FILE, **arrays)
     (directory / CONFIG_FILE).write_text(json.dumps(asdict(config), indent=2) + "\n")
     return directory
