@@ -34,7 +34,7 @@ from apap_mi.geometry.poisson import PoissonSystem, RestrictedSolve
 from apap_mi.metrics import handle_error
 from apap_mi.options import TURNING_INITS
 from apap_mi.optim import make_optimizer
-from apap_mi.presets import preset
+from apap_mi.presets import SKIP_EVIDENCE, preset
 from apap_mi.trust import GateResult, Safeguards, TrustResult, prior_gate, trust_region
 
 
@@ -486,7 +486,7 @@ def skipped_second_stage(config: DeformConfig, prior) -> tuple[DeformConfig, str
     if config.preset_skips_second_stage and preset(config.prior, config.dim, config.preset).skip_second_stage:
         reason = (f"the {config.preset} preset of prior '{config.prior}' runs no SecondStage in {config.dim.upper()}: "
                   "on its validation edits there the SDS term took shapes farther from the intended ones than L_h "
-                  "alone (experiments/results/validation_3d.md), so the result is the L_h one "
+                  f"alone ({SKIP_EVIDENCE.get(config.prior, 'experiments/README.md')}), so the result is the L_h one "
                   "(--no-skip-second-stage runs it)")
     elif config.preset_skips_second_stage:
         reason = "the SecondStage was skipped as asked (--skip-second-stage), so the result is the L_h one"

@@ -157,7 +157,8 @@ _EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0, sds_variant="sds", sds_draw
 # the intended shape on 5 of 8 (validation_exemplar_3d.md), so the 3D row still skips it by default.
 _EXEMPLAR_3D = dict(_EMBEDDED_3D, sds_variant="sds", sds_draws=1, sds_frame="shape")
 _EXEMPLAR_SOURCE = ("the embedded preset's SecondStage with SDS and framing, chosen on APAP-Synth validation edits with "
-                    "the exemplar prior (experiments/results/validation_exemplar_k16.md)")
+                    "the exemplar prior (experiments/results/validation_exemplar_k16.md; in 3D, "
+                    "validation_exemplar_3d.md)")
 
 PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "sd", "2d"): Preset(resolution=512, **_PAPER_2D),
@@ -191,6 +192,10 @@ PRESET_NAMES = tuple(dict.fromkeys(name for name, _, _ in PRESETS))
 
 DEFAULT_PRESET: dict[str, str] = {"sd": "paper", "tiny": "embedded", "exemplar": "embedded", "none": "paper"}
 """prior -> the preset it gets when ``DeformConfig.preset`` is None (the only place that names it)."""
+
+SKIP_EVIDENCE: dict[str, str] = {"tiny": "experiments/results/validation_3d.md",
+                                  "exemplar": "experiments/results/validation_exemplar_3d.md"}
+"""prior -> the measurement behind its rows' ``skip_second_stage`` (named in the warning a skipped run gives)."""
 
 FIELDS = tuple(f.name for f in fields(Preset) if f.name != "source")
 """The DeformConfig fields that a preset fills (each ``None`` in DeformConfig by default)."""

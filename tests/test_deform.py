@@ -161,8 +161,8 @@ def test_cli_sds_variant_as_a_user_types_it(tmp_path):
     save_obj(m, tmp_path / "mesh.obj")
     write_edit_json(Edit([40], m.V[[40]] + [0.0, 0.08, 0.0], [3], m.V[[3]]), m, tmp_path / "edit.json")
     base = [sys.executable, "-m", "apap_mi.cli", "deform", str(tmp_path / "mesh.obj"), "--edit", str(tmp_path / "edit.json"),
-            "--object", "table", "--iters-first", "5", "--iters-second", "3", "--lora-steps", "0", "--min-prior-gap", "0",
-            "--resolution", "32", "--spp", "1", "--frame-every", "0", "--picture-resolution", "32"]
+            "--object", "table", "--prior", "tiny", "--iters-first", "5", "--iters-second", "3", "--lora-steps", "0",
+            "--min-prior-gap", "0", "--resolution", "32", "--spp", "1", "--frame-every", "0", "--picture-resolution", "32"]
     r = subprocess.run(base + ["--sds-variant", "dds", "--deterministic", "--out", str(tmp_path / "dds")],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

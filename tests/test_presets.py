@@ -195,3 +195,14 @@ def test_every_deform_flag_has_help_and_no_default_of_its_own():
             assert action.help and docs[action.dest].split()[0] in action.help.replace("turn off: ", ""), action.dest
             assert action.default is None, f"--{action.dest} restates a default: {action.default!r}"
     assert seen == config_fields - {"object_name"}  # --object sets object_name (mesh and edit group)
+
+
+def test_every_row_that_skips_the_second_stage_names_a_stored_measurement():
+    """The warning of a skipped SecondStage names the measurement behind the skip; it must exist."""
+    from apap_mi.presets import SKIP_EVIDENCE
+
+    repo = Path(__file__).resolve().parents[1]
+    skipping = {prior for (_, prior, _), row in PRESETS.items() if row.skip_second_stage}
+    assert skipping == {"tiny", "exemplar"} and skipping <= set(SKIP_EVIDENCE)
+    for prior in skipping:
+        assert (repo / SKIP_EVIDENCE[prior]).is_file(), SKIP_EVIDENCE[prior]

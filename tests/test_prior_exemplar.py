@@ -190,7 +190,8 @@ def test_deform_with_the_exemplar_prior_from_the_command_line(tmp_path):
 
     sample = sample_dir()
     base = [sys.executable, "-m", "apap_mi.cli", "deform", str(sample / "mesh.obj"), "--edit", str(sample / "edit.json"),
-            "--prior", "exemplar", "--iters-first", "20", "--iters-second", "5", "--spp", "1"]
+            "--prior", "exemplar", "--iters-first", "20", "--iters-second", "5", "--spp", "1", "--frame-every", "0",
+            "--picture-resolution", "32"]
     run = subprocess.run(base + ["--sds-frame", "shape", "--out", str(tmp_path / "run")], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-3000:]
     report = json.loads((tmp_path / "run" / "report.json").read_text())

@@ -182,7 +182,7 @@ def test_cli_3d_embedded_default_is_the_L_h_result_until_asked_for_the_second_st
     write_edit_json(Edit([top], m.V[[top]] + [0, 0.1, 0], [bottom], m.V[[bottom]]), m, tmp_path / "edit.json")
     base = [sys.executable, "-m", "apap_mi.cli", "deform", str(tmp_path / "mesh.obj"), "--edit",
             str(tmp_path / "edit.json"), "--object", "vase", "--iters-first", "5", "--iters-second", "3",
-            "--lora-steps", "0", "--resolution", "32", "--spp", "1"]
+            "--lora-steps", "0", "--resolution", "32", "--spp", "1", "--frame-every", "0", "--picture-resolution", "32"]
 
     def run(*flags, out):
         r = subprocess.run(base + [*flags, "--out", str(tmp_path / out)], capture_output=True, text=True)
@@ -197,6 +197,8 @@ def test_cli_3d_embedded_default_is_the_L_h_result_until_asked_for_the_second_st
     assert "runs no SecondStage" not in r.stderr and asked["safeguards"]["skip_reason"] is None
     assert asked["iterations"] == {"first": 5, "second": 3}
     assert asked["config"]["optimizer_second"] == "uniform_adam"  # the 3D row's rule where it is asked for
+    # the default prior's 3D row: framed SDS against the exemplars of the 3D rig's views
+    assert asked["config"]["sds_variant"] == "sds" and asked["config"]["sds_frame"] == "shape"
 
 
 def Edit_for(m):
