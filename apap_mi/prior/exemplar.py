@@ -188,9 +188,9 @@ class ExemplarPrior(TinyPrior):
         return out
 
     def _stats(self, label: int) -> tuple[torch.Tensor, ...]:
-        """The exemplars of class ``label`` (all for the null class) and their mirror images, at the working size, as
-        (U (K, 3, P): 2 rgb - 1 over black, N (K, P): 1 - coverage, ||n||^2 (K,), ||u_c||^2 (K, 3), <u_c, n> (K, 3)),
-        made at the class's first use."""
+        """The exemplars of class ``label`` (all for the null class) of the prior's ``kind``, and their mirror images, at
+        the working size, as (U (K, 3, P): 2 rgb - 1 over black, N (K, P): 1 - coverage, ||n||^2 (K,), ||u_c||^2 (K, 3),
+        <u_c, n> (K, 3)), made at the (kind, class)'s first use."""
         key = (self.kind, label)
         if key not in self._cache:
             ours = self._kinds == self.kind
