@@ -81,7 +81,7 @@ class ExemplarPrior(TinyPrior):
     ``images`` (N, S, S, 3) uint8 renders over black, ``masks`` (N, S, S) uint8 coverage, ``labels`` (N,)
     category indices into ``categories``, ``kinds`` (N,) the camera rig each was rendered from: '2d' (the planar
     mesh's front view) or '3d' (one of the 3D rig's four views; None: all '2d'). The prior scores a render against
-    the exemplars of one kind, ``kind`` (the first of '2d', '3d' the set has; :meth:`for_rig` picks it for a run).
+    the exemplars of one kind, ``kind`` (the first of '2d', '3d' the set has; :meth:`for_rig` picks another for a run).
     :meth:`load` reads a folder written by :func:`save_exemplars`.
     """
 
@@ -89,8 +89,8 @@ class ExemplarPrior(TinyPrior):
 
     def __init__(self, images: np.ndarray, masks: np.ndarray, labels: np.ndarray, categories: tuple[str, ...],
                  config: ExemplarConfig | None = None, category: str | None = None, sds: SDSConfig | None = None,
-                 device: str | torch.device = "cpu", object_name: str | None = None, kinds: np.ndarray | None = None,
-                 kind: str | None = None) -> None:
+                 device: str | torch.device = "cpu", object_name: str | None = None,
+                 kinds: np.ndarray | None = None) -> None:
         config = config if config is not None else ExemplarConfig()
         if config.bandwidth < 0:
             raise ValueError(f"bandwidth must be >= 0, got {config.bandwidth}")
@@ -116,9 +116,7 @@ class ExemplarPrior(TinyPrior):
         if len(self._kinds) != len(images) or not set(self._kinds) <= set(KINDS):
             raise ValueError(f"kinds must give one of {KINDS} per exemplar, got {sorted(set(self._kinds))} for "
                              f"{len(self._kinds)} of {len(images)}")
-        self.kind = kind if kind is not None else next(k for k in KINDS if k in self._kinds)
-        if self.kind not in self.kinds_present:
-            raise ValueError(self._missing_kind(self.kind))
+        self.kind = self.kinds_present[0]
         self._cache: dict[tuple[str, int], tuple[torch.Tensor, ...]] = {}  # shared by for_rig's copies
         if category is None and object_name is not None:
             category = match_category(object_name, self.config.categories)
