@@ -144,7 +144,26 @@ class DeformConfig:
     w_h: float = 1.0
     """Weight of the handle loss L_h."""
     w_sds: float = 1.0
-    """Weight of L_SDS."""
+    """Weight of L_SDS; 0 -> the SecondStage renders nothing (its other terms alone)."""
+    w_contact: float | None = None
+    """Weight of the ground-contact term L_c of the SecondStage: where an anchor rests on the ground (the lowest
+    vertices along +y), the source's other vertices on the ground keep their height, so that an edit that lifts
+    one part does not lift the feet it leaves free (``apap_mi.geometry.contact``); 0 -> off (the paper);
+    None -> from the preset."""
+    w_box: float | None = None
+    """Weight of L_box, the SecondStage's term that keeps the L_h result's bounding box (smooth extents,
+    ``apap_mi.deform.box_loss``): the handles set the shape's size and proportions, the prior corrects its shape
+    inside them; 0 -> off (the paper); None -> from the preset."""
+    w_symmetry: float | None = None
+    """Weight of L_sym, the SecondStage's term that keeps the source's mirror planes (x or z through its box's
+    centre, where the mirrored source lies on itself): dragging one corner of a symmetric object moves its mirror
+    image alike (``apap_mi.geometry.symmetry``); 0 -> off (the paper); None -> from the preset."""
+    symmetry_tolerance: float = 1.5
+    """How close the mirrored source must lie to itself for a plane to count: the 99th percentile of its vertices'
+    distances to the nearest vertex, in mean edge lengths (a remeshed symmetric shape: about 0.6)."""
+    contact_tolerance: float = 0.01
+    """Height above the lowest vertex, as a fraction of the mesh's height, within which a vertex touches the
+    ground (the ground-contact term's set)."""
     anchor_weight: float = 1.0
     """lambda of Eqn. 3 (the official code's constraint weight)."""
     region_radius: float | None = None
@@ -246,10 +265,17 @@ class DeformConfig:
             value = getattr(self, name)
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise ConfigError(f"{flag_name(name)} must be a positive number, got {value}")
-        for name in ("w_h", "w_sds", "region_radius", "smooth_length", "min_prior_gap", "sds_guidance_scale"):
+        for name in ("w_h", "w_sds", "w_contact", "w_box", "w_symmetry", "region_radius", "smooth_length", "min_prior_gap",
+                     "sds_guidance_scale"):
             value = getattr(self, name)
             if value is not None and not (value >= 0 and math.isfinite(value)):
                 raise ConfigError(f"{flag_name(name)} must be a finite number >= 0, got {value}")
+        if not (self.symmetry_tolerance > 0 and math.isfinite(self.symmetry_tolerance)):
+            raise ConfigError(f"{flag_name('symmetry_tolerance')} must be a positive number (of edge lengths), got "
+                              f"{self.symmetry_tolerance}")
+        if not 0 <= self.contact_tolerance < 1:
+            raise ConfigError(f"{flag_name('contact_tolerance')} must lie in [0, 1) (a fraction of the mesh's height), "
+                              f"got {self.contact_tolerance}")
         if self.trust_iou is not None and not 0 <= self.trust_iou <= 1:
             raise ConfigError(f"{flag_name('trust_iou')} must lie in [0, 1] (a silhouette IoU), got {self.trust_iou}")
         if self.sds_t_max is not None and not 0 < self.sds_t_max <= 1:

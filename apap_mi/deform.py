@@ -2,11 +2,13 @@
 
     J <- J_0
     FirstStage:  M iterations   J <- Adam(J, grad_J  w_h L_h(V*(J)))
-    SecondStage: N iterations   J <- Adam(J, grad_J (w_h L_h(V*(J)) + w_sds L_SDS(R(V*(J), C_i))))
+    SecondStage: N iterations   J <- Adam(J, grad_J (w_h L_h(V*(J)) + w_sds L_SDS(R(V*(J), C_i)) + w_c L_c(V*(J))))
 
 with V*(J) the anchored Poisson solve of Eqn. 4 (:class:`apap_mi.geometry.PoissonSystem`), R the
 Mitsuba renderer (:class:`apap_mi.render.Renderer`) and L_SDS from an image prior
-(:mod:`apap_mi.prior`), instance-adapted with LoRA on renders of the source beforehand.
+(:mod:`apap_mi.prior`), instance-adapted with LoRA on renders of the source beforehand. L_c, the
+ground contact (:mod:`apap_mi.geometry.contact`; w_c = ``config.w_contact``, 0 in the paper), keeps the
+feet of an object anchored on the ground on it.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ import torch
 from apap_mi.config import DeformConfig, prepare_edit  # noqa: F401  (this module's API: deform(mesh, edit, DeformConfig(...)))
 from apap_mi.edit import Edit
 from apap_mi.errors import UserError
+from apap_mi.geometry.contact import UP_AXIS, GroundContact, ground_contact
 from apap_mi.geometry.mesh import Mesh, drop_small_components
+from apap_mi.geometry.symmetry import Reflection, mirror_planes
 from apap_mi.geometry.operators import flatten_jacobians, jacobians
 from apap_mi.geometry.poisson import PoissonSystem, RestrictedSolve
 from apap_mi.metrics import handle_error
@@ -66,6 +70,10 @@ class Result:
     """Per stage: 'total' and a breakdown ('solve', 'render', 'prior', 'backward', 'step')."""
     handle_error_before: float
     handle_error_after: float
+    contact_vertices: int = 0
+    """Vertices the SecondStage's ground contact kept on the ground (0: none; ``apap_mi.geometry.contact``)."""
+    mirror_planes: tuple[str, ...] = ()
+    """Normals ('x', 'z') of the source's mirror planes the SecondStage kept (``apap_mi.geometry.symmetry``)."""
     safeguards: Safeguards = field(default_factory=Safeguards)
     """What the SecondStage's safeguards decided (``apap_mi.trust``): why it was skipped for an unknown
     object, the gate's errors, the trust region's alpha and IoUs."""
@@ -81,6 +89,43 @@ def handle_loss(V: torch.Tensor, handle_ids: torch.Tensor | None, T_h: torch.Ten
     ``handle_ids`` None: ``V`` holds the handles' rows only (K_h V, in T_h's order)."""
     V_h = V if handle_ids is None else V[handle_ids]
     return ((V_h - T_h) ** 2).sum(dim=-1).mean()
+
+
+def contact_loss(V: torch.Tensor, contact_ids: torch.Tensor, heights: torch.Tensor) -> torch.Tensor:
+    """L_c = mean over the ground-contact vertices of (y(V) - y(V_source))^2 (:mod:`apap_mi.geometry.contact`)."""
+    return ((V[contact_ids, UP_AXIS] - heights) ** 2).mean()
+
+
+def symmetry_loss(V: torch.Tensor, V_source: torch.Tensor, planes: list[tuple[int, torch.Tensor]]) -> torch.Tensor:
+    """L_sym = sum over the source's mirror planes (axis, pi) of mean over v of ||D_v - S D_pi(v) - 2 delta n||^2, with
+    D = V - V_source, S the reflection's linear part and delta the plane's shift, at its minimiser
+    (:mod:`apap_mi.geometry.symmetry`)."""
+    D = V - V_source
+    total = torch.zeros((), dtype=V.dtype, device=V.device)
+    for axis, mirror in planes:
+        sign = torch.ones(3, dtype=V.dtype, device=V.device)
+        sign[axis] = -1.0
+        r = D - D[mirror] * sign
+        along = r[:, axis] - r[:, axis].mean()  # the plane may shift along its normal
+        total = total + (along ** 2 + (r ** 2).sum(dim=1) - r[:, axis] ** 2).mean()
+    return total
+
+
+BOX_SOFTNESS = 0.01
+"""tau of :func:`soft_box` (normalised units): the extents are log-sum-exps, so a few vertices near each extreme
+share the gradient, not the one extreme vertex alone."""
+
+
+def soft_box(V: torch.Tensor, tau: float = BOX_SOFTNESS) -> torch.Tensor:
+    """(2, 3): smooth upper and lower extents of V (N, 3) per axis, tau logsumexp(+-V / tau); within tau log N
+    of the true max / min, and differentiable everywhere."""
+    return torch.stack([tau * torch.logsumexp(V / tau, dim=0), -tau * torch.logsumexp(-V / tau, dim=0)])
+
+
+def box_loss(V: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+    """L_box = sum over the six faces of the bounding box of (extent(V) - extent of ``box``)^2 (:func:`soft_box`):
+    the SecondStage's term that keeps the L_h result's size and proportions, which the handles set."""
+    return ((soft_box(V) - box) ** 2).sum()
 
 
 def poisson_init(mesh: Mesh, edit: Edit, G=None, M=None, J=None) -> np.ndarray:
@@ -232,6 +277,14 @@ class Problem:
     handle_solve: RestrictedSolve | None = None
     """K_h V* without a full solve (:meth:`PoissonSystem.restricted`), for the FirstStage, whose loss
     reads nothing else; None where it would not fit in memory (then the full solve)."""
+    contact: GroundContact | None = None
+    """The SecondStage's ground contact (``config.w_contact`` > 0 and an anchor on the ground), or None."""
+    contact_ids: torch.Tensor | None = None
+    """``contact.ids`` as a tensor."""
+    contact_heights: torch.Tensor | None = None
+    """``contact.heights`` as a tensor."""
+    symmetry: tuple[Reflection, ...] = ()
+    """The source's mirror planes that the SecondStage keeps (``config.w_symmetry`` > 0), or none."""
 
 
 @dataclass
@@ -246,6 +299,8 @@ class _Run:
     on_iteration: object | None = None
     smoother: object | None = None
     """(I + lambda L_F)^-1 applied to the SecondStage gradient of J (``config.smooth_length`` > 0), or None."""
+    box_first: torch.Tensor | None = None
+    """:func:`soft_box` of the L_h result, which the SecondStage keeps (``config.w_box`` > 0), or None."""
 
 
 def build_problem(mesh: Mesh, edit: Edit, config: DeformConfig) -> Problem:
@@ -258,10 +313,18 @@ def build_problem(mesh: Mesh, edit: Edit, config: DeformConfig) -> Problem:
     system = PoissonSystem(mesh.V, mesh.F, used.anchor_ids, anchor_weight=config.anchor_weight,
                            planar=config.dim == "2d" and mesh.is_planar and bool(config.keep_planar), device=device)
     as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float64, device=device)  # noqa: E731
-    return Problem(mesh=mesh, edit=edit, edit_used=used, system=system,
+    contact = None
+    if config.runs_second_stage and config.w_contact:
+        contact = ground_contact(mesh.V, used.anchor_ids, used.handle_ids, config.contact_tolerance)
+    symmetry = ()
+    if config.runs_second_stage and config.w_symmetry:
+        symmetry = tuple(mirror_planes(mesh.V, mesh.F, config.symmetry_tolerance, planar=mesh.is_planar))
+    return Problem(mesh=mesh, edit=edit, edit_used=used, system=system, symmetry=symmetry,
                    handle_ids=torch.as_tensor(used.handle_ids, device=device),
                    T_h=as_tensor(used.handle_targets), T_a=as_tensor(used.anchor_targets),
-                   handle_solve=system.restricted(used.handle_ids))
+                   handle_solve=system.restricted(used.handle_ids), contact=contact,
+                   contact_ids=torch.as_tensor(contact.ids, device=device) if contact is not None else None,
+                   contact_heights=as_tensor(contact.heights) if contact is not None else None)
 
 
 def _run_stage(run: _Run, stage: int, iterations: int, state: _State, sds_term) -> None:
@@ -322,14 +385,18 @@ def _resumed_timer(state: _State, stage: int) -> tuple["_Timer", float]:
 
 def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, timer,
                need_V: bool = True) -> tuple[torch.Tensor | None, float, float]:
-    """One Adam step of w_h L_h + w_sds L_SDS on J; returns (V before the step, L_h, L_SDS).
+    """One Adam step of w_h L_h + w_sds L_SDS (+ w_c L_c in the SecondStage) on J; returns (V before the step,
+    L_h, L_SDS).
 
-    Without L_SDS only K_h V is solved for (``problem.handle_solve``); V is then solved (no graph)
+    With L_h alone only K_h V is solved for (``problem.handle_solve``); V is then solved (no graph)
     only where ``need_V`` asks for it, else returned as None."""
     p, config = run.problem, run.config
     gen = _iteration_generator(config.seed, stage, it)
+    contact = stage == 2 and p.contact is not None
+    box = stage == 2 and run.box_first is not None
+    mirrored = stage == 2 and bool(p.symmetry)
     with timer("solve"):
-        if sds_term is None and p.handle_solve is not None:
+        if sds_term is None and not (contact or box or mirrored) and p.handle_solve is not None:
             V = None
             L_h = handle_loss(p.handle_solve.solve(J, p.T_a), None, p.T_h)
         else:
@@ -337,6 +404,14 @@ def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, t
             L_h = handle_loss(V, p.handle_ids, p.T_h)
     L_sds = sds_term(V, it, gen, timer) if sds_term is not None else torch.zeros((), dtype=L_h.dtype)
     loss = config.w_h * L_h + config.w_sds * L_sds
+    if contact:
+        loss = loss + config.w_contact * contact_loss(V, p.contact_ids, p.contact_heights)
+    if box:
+        loss = loss + config.w_box * box_loss(V, run.box_first)
+    if mirrored:
+        V0 = torch.as_tensor(p.mesh.V, dtype=V.dtype, device=V.device)
+        planes = [(r.axis, torch.as_tensor(r.mirror, device=V.device)) for r in p.symmetry]
+        loss = loss + config.w_symmetry * symmetry_loss(V, V0, planes)
     opt.zero_grad(set_to_none=True)
     with timer("backward"):
         loss.backward()
@@ -460,7 +535,8 @@ def _deform(mesh, edit, config, out_dir, resume, progress, prior, on_iteration=N
     frames = outputs.FrameRecorder(out / "frames", pictures) if out is not None and config.frame_every else None
     run = _Run(problem, config, checkpoint, frames.add if frames is not None else None, progress, on_iteration,
                smoother=build_smoother(problem, config))
-    sds_term = _make_sds_term(renderer, prior, config, problem.mesh.V) if config.runs_second_stage else None
+    sds_term = (_make_sds_term(renderer, prior, config, problem.mesh.V) if config.runs_second_stage and config.w_sds
+                else None)
     with prior_session(prior, config):
         gate = optimise(run, state, sds_term,
                         gate=None if skip_reason else make_gate(problem, config, renderer, prior))
@@ -675,7 +751,10 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> GateResult | None
         _run_stage(run, 1, run.config.iters_first, state, None)
         state.stage, state.iteration, state.optimizer = 2, 0, None
     decision = None
-    if sds_term is not None and state.stage == 2:
+    second = sds_term is not None or (run.config.runs_second_stage and (run.problem.contact is not None
+                                                                         or bool(run.config.w_box)
+                                                                         or bool(run.problem.symmetry)))
+    if second and state.stage == 2:
         if state.J_first is None:
             state.J_first = state.J.detach().clone()
         if gate is not None:
@@ -683,6 +762,9 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> GateResult | None
             if state.iteration == 0 and not decision.runs_second_stage:
                 return decision
         run.problem.system.switch_to_fast_solves()  # two full solves per iteration from here on
+        if run.config.w_box:
+            with torch.no_grad():
+                run = dataclasses.replace(run, box_first=soft_box(run.problem.system.solve(state.J_first, run.problem.T_a)))
         _run_stage(run, 2, run.config.iters_second, state, sds_term)
     return decision
 
@@ -778,6 +860,8 @@ def _result(problem: Problem, config: DeformConfig, state: _State, safeguards: S
                   history=state.history, seconds=state.seconds,
                   handle_error_before=handle_error(problem.mesh.V, edit.handle_ids, edit.handle_targets),
                   handle_error_after=handle_error(V, edit.handle_ids, edit.handle_targets),
+                  contact_vertices=len(problem.contact.ids) if problem.contact is not None and config.runs_second_stage else 0,
+                  mirror_planes=tuple("xyz"[r.axis] for r in problem.symmetry) if config.runs_second_stage else (),
                   safeguards=safeguards if safeguards is not None else Safeguards())
 
 

@@ -88,6 +88,12 @@ class Preset:
     """Trust region of the SecondStage around the L_h result, as a silhouette IoU (the paper: 0, none)."""
     skip_unknown: bool = False
     """Skip the SecondStage for objects the prior has no model of (the paper: run it)."""
+    w_contact: float = 0.0
+    """Weight of the ground-contact term L_c of the SecondStage (``apap_mi.geometry.contact``; the paper: 0, none)."""
+    w_box: float = 0.0
+    """Weight of the SecondStage's term that keeps the L_h result's bounding box (the paper: 0, none)."""
+    w_symmetry: float = 0.0
+    """Weight of the SecondStage's term that keeps the source's mirror planes (the paper: 0, none)."""
     skip_second_stage: bool = False
     """Skip the SecondStage on every object, with a warning: on this dimension's validation edits the
     prior's SDS term moved results away from the intended shapes, where L_h alone did not (the paper: run it)."""

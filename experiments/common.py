@@ -253,6 +253,26 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("exemplar_k16_sds_framed_lr4e-3_nogate", "Exemplar prior (k 16, SDS, framed, lr2 4e-3, no gate)",
            exemplars=_EXEMPLARS, exemplar_neighbours=16,
            overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"), ("lr_second", 4e-3))),
+    # The ground contact (apap_mi.geometry.contact): where an anchor rests on the ground, the SecondStage keeps the source's
+    # other vertices on the ground at their height (L_c, w_contact 1, the weight of L_h). With the prior's default
+    # SecondStage (run in 3D too, where the preset skips it), and without any prior (w_sds 0: L_h + L_c alone, no render),
+    # which tells the contact's share from the prior's.
+    Method("ours_contact", "Ours (+ ground contact)", overrides=(("w_contact", 1.0),) + _RUN_SECOND),
+    Method("contact_only", "L_h + ground contact (no SDS)", overrides=(("w_contact", 1.0), ("w_sds", 0.0)) + _RUN_SECOND),
+    # ... and the L_h result's bounding box kept (L_box, w_box 1): the handles set the size and proportions, the prior
+    # corrects the shape inside them (on the validation 3D edits the prior alone pulled proportions towards its neighbours').
+    # ... and the source's mirror planes kept (L_sym, w_symmetry 1; apap_mi.geometry.symmetry): a corner dragged up moves
+    # its mirror images alike, as the edits of made objects do; with the prior, and without (w_sds 0).
+    Method("ours_contact_sym", "Ours (+ ground contact, symmetry)", overrides=(("w_contact", 1.0), ("w_symmetry", 1.0))
+           + _RUN_SECOND),
+    Method("contact_sym_only", "L_h + ground contact + symmetry (no SDS)",
+           overrides=(("w_contact", 1.0), ("w_symmetry", 1.0), ("w_sds", 0.0)) + _RUN_SECOND),
+    Method("contact_sym10_only", "L_h + ground contact + symmetry ×10 (no SDS)",
+           overrides=(("w_contact", 1.0), ("w_symmetry", 10.0), ("w_sds", 0.0)) + _RUN_SECOND),
+    Method("contact_sym100_only", "L_h + ground contact + symmetry ×100 (no SDS)",
+           overrides=(("w_contact", 1.0), ("w_symmetry", 100.0), ("w_sds", 0.0)) + _RUN_SECOND),
+    Method("ours_contact_box", "Ours (+ ground contact, box kept)", overrides=(("w_contact", 1.0), ("w_box", 1.0))
+           + _RUN_SECOND),
     # ... framed with k 0 (run on the first 4 validation edits only, not stored: experiments/README.md)
     Method("exemplar_sds_framed_nogate", "Exemplar prior (SDS, framed, no gate)", exemplars=_EXEMPLARS,
            exemplar_neighbours=0, overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"),)),
