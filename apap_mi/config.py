@@ -143,17 +143,13 @@ class DeformConfig:
     3D); None -> from the preset; False runs it."""
     w_h: float = 1.0
     """Weight of the handle loss L_h."""
-    w_sds: float = 1.0
-    """Weight of L_SDS; 0 -> the SecondStage renders nothing (its other terms alone)."""
+    w_sds: float | None = None
+    """Weight of L_SDS; 0 -> the SecondStage renders nothing (its other terms alone); None -> from the preset."""
     w_contact: float | None = None
     """Weight of the ground-contact term L_c of the SecondStage: where an anchor rests on the ground (the lowest
     vertices along +y), the source's other vertices on the ground keep their height, so that an edit that lifts
     one part does not lift the feet it leaves free (``apap_mi.geometry.contact``); 0 -> off (the paper);
     None -> from the preset."""
-    w_box: float | None = None
-    """Weight of L_box, the SecondStage's term that keeps the L_h result's bounding box (smooth extents,
-    ``apap_mi.deform.box_loss``): the handles set the shape's size and proportions, the prior corrects its shape
-    inside them; 0 -> off (the paper); None -> from the preset."""
     w_symmetry: float | None = None
     """Weight of L_sym, the SecondStage's term that keeps the source's mirror planes (x or z through its box's
     centre, where the mirrored source lies on itself): dragging one corner of a symmetric object moves its mirror
@@ -265,7 +261,7 @@ class DeformConfig:
             value = getattr(self, name)
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise ConfigError(f"{flag_name(name)} must be a positive number, got {value}")
-        for name in ("w_h", "w_sds", "w_contact", "w_box", "w_symmetry", "region_radius", "smooth_length", "min_prior_gap",
+        for name in ("w_h", "w_sds", "w_contact", "w_symmetry", "region_radius", "smooth_length", "min_prior_gap",
                      "sds_guidance_scale"):
             value = getattr(self, name)
             if value is not None and not (value >= 0 and math.isfinite(value)):

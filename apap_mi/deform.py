@@ -111,23 +111,6 @@ def symmetry_loss(V: torch.Tensor, V_source: torch.Tensor, planes: list[tuple[in
     return total
 
 
-BOX_SOFTNESS = 0.01
-"""tau of :func:`soft_box` (normalised units): the extents are log-sum-exps, so a few vertices near each extreme
-share the gradient, not the one extreme vertex alone."""
-
-
-def soft_box(V: torch.Tensor, tau: float = BOX_SOFTNESS) -> torch.Tensor:
-    """(2, 3): smooth upper and lower extents of V (N, 3) per axis, tau logsumexp(+-V / tau); within tau log N
-    of the true max / min, and differentiable everywhere."""
-    return torch.stack([tau * torch.logsumexp(V / tau, dim=0), -tau * torch.logsumexp(-V / tau, dim=0)])
-
-
-def box_loss(V: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
-    """L_box = sum over the six faces of the bounding box of (extent(V) - extent of ``box``)^2 (:func:`soft_box`):
-    the SecondStage's term that keeps the L_h result's size and proportions, which the handles set."""
-    return ((soft_box(V) - box) ** 2).sum()
-
-
 def poisson_init(mesh: Mesh, edit: Edit, G=None, M=None, J=None) -> np.ndarray:
     """J of the Poisson solve with the handles as hard constraints (Table 1, 'Poisson init.').
 
@@ -299,8 +282,6 @@ class _Run:
     on_iteration: object | None = None
     smoother: object | None = None
     """(I + lambda L_F)^-1 applied to the SecondStage gradient of J (``config.smooth_length`` > 0), or None."""
-    box_first: torch.Tensor | None = None
-    """:func:`soft_box` of the L_h result, which the SecondStage keeps (``config.w_box`` > 0), or None."""
 
 
 def build_problem(mesh: Mesh, edit: Edit, config: DeformConfig) -> Problem:
@@ -393,10 +374,9 @@ def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, t
     p, config = run.problem, run.config
     gen = _iteration_generator(config.seed, stage, it)
     contact = stage == 2 and p.contact is not None
-    box = stage == 2 and run.box_first is not None
     mirrored = stage == 2 and bool(p.symmetry)
     with timer("solve"):
-        if sds_term is None and not (contact or box or mirrored) and p.handle_solve is not None:
+        if sds_term is None and not (contact or mirrored) and p.handle_solve is not None:
             V = None
             L_h = handle_loss(p.handle_solve.solve(J, p.T_a), None, p.T_h)
         else:
@@ -406,8 +386,6 @@ def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, t
     loss = config.w_h * L_h + config.w_sds * L_sds
     if contact:
         loss = loss + config.w_contact * contact_loss(V, p.contact_ids, p.contact_heights)
-    if box:
-        loss = loss + config.w_box * box_loss(V, run.box_first)
     if mirrored:
         V0 = torch.as_tensor(p.mesh.V, dtype=V.dtype, device=V.device)
         planes = [(r.axis, torch.as_tensor(r.mirror, device=V.device)) for r in p.symmetry]
@@ -752,7 +730,6 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> GateResult | None
         state.stage, state.iteration, state.optimizer = 2, 0, None
     decision = None
     second = sds_term is not None or (run.config.runs_second_stage and (run.problem.contact is not None
-                                                                         or bool(run.config.w_box)
                                                                          or bool(run.problem.symmetry)))
     if second and state.stage == 2:
         if state.J_first is None:
@@ -762,9 +739,6 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> GateResult | None
             if state.iteration == 0 and not decision.runs_second_stage:
                 return decision
         run.problem.system.switch_to_fast_solves()  # two full solves per iteration from here on
-        if run.config.w_box:
-            with torch.no_grad():
-                run = dataclasses.replace(run, box_first=soft_box(run.problem.system.solve(state.J_first, run.problem.T_a)))
         _run_stage(run, 2, run.config.iters_second, state, sds_term)
     return decision
 

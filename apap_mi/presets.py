@@ -88,10 +88,10 @@ class Preset:
     """Trust region of the SecondStage around the L_h result, as a silhouette IoU (the paper: 0, none)."""
     skip_unknown: bool = False
     """Skip the SecondStage for objects the prior has no model of (the paper: run it)."""
+    w_sds: float = 1.0
+    """Weight of L_SDS in the SecondStage (the paper: 1); 0: the SecondStage's other terms alone, no render."""
     w_contact: float = 0.0
     """Weight of the ground-contact term L_c of the SecondStage (``apap_mi.geometry.contact``; the paper: 0, none)."""
-    w_box: float = 0.0
-    """Weight of the SecondStage's term that keeps the L_h result's bounding box (the paper: 0, none)."""
     w_symmetry: float = 0.0
     """Weight of the SecondStage's term that keeps the source's mirror planes (the paper: 0, none)."""
     skip_second_stage: bool = False
@@ -158,13 +158,18 @@ _EMBEDDED_SOURCE = ("paper's schedule; SecondStage chosen on APAP-Synth validati
 # (validation_exemplar_k16.md; t <= 0.25 tied it on the sum, 7 + 11, and t 0.5 stayed: validation_exemplar_k16_t025.md).
 _EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0, sds_variant="sds", sds_draws=1, sds_frame="shape")
 # In 3D the exemplar prior scores each render against the exemplars of the 3D rig's four views (the shipped set has
-# both rigs; ExemplarPrior.for_rig). Its SecondStage (--no-skip-second-stage) is the 2D one: SDS, one draw, framed.
-# On 8 validation 3D edits it brought every result closer to the family than L_h alone (8 of 8) but farther from
-# the intended shape on 5 of 8 (validation_exemplar_3d.md), so the 3D row still skips it by default.
-_EXEMPLAR_3D = dict(_EMBEDDED_3D, sds_variant="sds", sds_draws=1, sds_frame="shape")
+# both rigs; ExemplarPrior.for_rig); its SDS step is the 2D one: one draw, framed. Alone, on 8 validation 3D edits it
+# brought every result closer to the family than L_h alone (8 of 8) but farther from the intended shape on 5 of 8
+# (validation_exemplar_3d.md). With the ground contact (w_contact 1) and the source's mirror planes (w_symmetry 10:
+# 1 and 100 did worse, validation_sym_fast_3d.md) the SecondStage is closer than L_h alone to the intended shape on 6
+# of 8 and to the family on 8 of 8 without the SDS term, and on 5 (1 tie) and 8 with it (validation_sym_b_3d.md: better
+# means of family distance and GIQA, worse of Chamfer, five times the time). So the 3D row runs the SecondStage with
+# those two terms and w_sds 0 (no render); --w-sds 1 adds the prior's SDS.
+_EXEMPLAR_3D = dict(_EMBEDDED_3D, sds_variant="sds", sds_draws=1, sds_frame="shape", skip_second_stage=False, w_sds=0.0,
+                    w_contact=1.0, w_symmetry=10.0)
 _EXEMPLAR_SOURCE = ("the embedded preset's SecondStage with SDS and framing, chosen on APAP-Synth validation edits with "
-                    "the exemplar prior (experiments/results/validation_exemplar_k16.md; in 3D, "
-                    "validation_exemplar_3d.md)")
+                    "the exemplar prior (experiments/results/validation_exemplar_k16.md; in 3D, the ground contact and "
+                    "symmetry without SDS: validation_sym_fast_3d.md, validation_sym_b_3d.md)")
 
 PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "sd", "2d"): Preset(resolution=512, **_PAPER_2D),
@@ -199,8 +204,7 @@ PRESET_NAMES = tuple(dict.fromkeys(name for name, _, _ in PRESETS))
 DEFAULT_PRESET: dict[str, str] = {"sd": "paper", "tiny": "embedded", "exemplar": "embedded", "none": "paper"}
 """prior -> the preset it gets when ``DeformConfig.preset`` is None (the only place that names it)."""
 
-SKIP_EVIDENCE: dict[str, str] = {"tiny": "experiments/results/validation_3d.md",
-                                  "exemplar": "experiments/results/validation_exemplar_3d.md"}
+SKIP_EVIDENCE: dict[str, str] = {"tiny": "experiments/results/validation_3d.md"}
 """prior -> the measurement behind its rows' ``skip_second_stage`` (named in the warning a skipped run gives)."""
 
 FIELDS = tuple(f.name for f in fields(Preset) if f.name != "source")

@@ -113,8 +113,11 @@ _V1 = (("optimizer_second", "adam"), ("lr_second", 3e-4), ("min_prior_gap", 0.0)
 
 _EXEMPLARS = "apap_mi/data/exemplar_prior"
 """The shipped exemplar set (the runs of validation_exemplar*.md used a copy of it in experiments/runs/exemplar)."""
-_EXEMPLAR_RUN = (("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND
-"""No gate (its threshold is the DDPM's) and no LoRA (the exemplar prior has no instance adaptation)."""
+_PRIOR_ALONE = (("w_sds", 1.0), ("w_contact", 0.0), ("w_symmetry", 0.0))
+"""The SecondStage's SDS term without the ground contact and symmetry terms (the 3D exemplar row has those and no SDS):
+for the methods that measure a prior alone."""
+_EXEMPLAR_RUN = (("min_prior_gap", 0.0), ("lora", False)) + _RUN_SECOND + _PRIOR_ALONE
+"""No gate (its threshold is the DDPM's), no LoRA (the exemplar prior has no instance adaptation), the prior alone."""
 _EXEMPLAR_SDS = (("sds_variant", "sds"), ("sds_draws", 1)) + _EXEMPLAR_RUN
 """The paper's SDS with one draw, no gate, no LoRA."""
 
@@ -257,22 +260,20 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     # other vertices on the ground at their height (L_c, w_contact 1, the weight of L_h). With the prior's default
     # SecondStage (run in 3D too, where the preset skips it), and without any prior (w_sds 0: L_h + L_c alone, no render),
     # which tells the contact's share from the prior's.
-    Method("ours_contact", "Ours (+ ground contact)", overrides=(("w_contact", 1.0),) + _RUN_SECOND),
-    Method("contact_only", "L_h + ground contact (no SDS)", overrides=(("w_contact", 1.0), ("w_sds", 0.0)) + _RUN_SECOND),
-    # ... and the L_h result's bounding box kept (L_box, w_box 1): the handles set the size and proportions, the prior
-    # corrects the shape inside them (on the validation 3D edits the prior alone pulled proportions towards its neighbours').
-    # ... and the source's mirror planes kept (L_sym, w_symmetry 1; apap_mi.geometry.symmetry): a corner dragged up moves
-    # its mirror images alike, as the edits of made objects do; with the prior, and without (w_sds 0).
-    Method("ours_contact_sym", "Ours (+ ground contact, symmetry)", overrides=(("w_contact", 1.0), ("w_symmetry", 1.0))
-           + _RUN_SECOND),
+    Method("ours_contact", "Ours (+ ground contact)",
+           overrides=(("w_sds", 1.0), ("w_contact", 1.0), ("w_symmetry", 0.0)) + _RUN_SECOND),
+    Method("contact_only", "L_h + ground contact (no SDS)",
+           overrides=(("w_contact", 1.0), ("w_sds", 0.0), ("w_symmetry", 0.0)) + _RUN_SECOND),
+    # ... and the source's mirror planes kept (L_sym, w_symmetry 1, 10 or 100; apap_mi.geometry.symmetry): a corner dragged
+    # up moves its mirror images alike, as the edits of made objects do; with the prior (w 10), and without (w_sds 0).
+    Method("ours_contact_sym10", "Ours (+ ground contact, symmetry ×10)",
+           overrides=(("w_sds", 1.0), ("w_contact", 1.0), ("w_symmetry", 10.0)) + _RUN_SECOND),
     Method("contact_sym_only", "L_h + ground contact + symmetry (no SDS)",
            overrides=(("w_contact", 1.0), ("w_symmetry", 1.0), ("w_sds", 0.0)) + _RUN_SECOND),
     Method("contact_sym10_only", "L_h + ground contact + symmetry ×10 (no SDS)",
            overrides=(("w_contact", 1.0), ("w_symmetry", 10.0), ("w_sds", 0.0)) + _RUN_SECOND),
     Method("contact_sym100_only", "L_h + ground contact + symmetry ×100 (no SDS)",
            overrides=(("w_contact", 1.0), ("w_symmetry", 100.0), ("w_sds", 0.0)) + _RUN_SECOND),
-    Method("ours_contact_box", "Ours (+ ground contact, box kept)", overrides=(("w_contact", 1.0), ("w_box", 1.0))
-           + _RUN_SECOND),
     # ... framed with k 0 (run on the first 4 validation edits only, not stored: experiments/README.md)
     Method("exemplar_sds_framed_nogate", "Exemplar prior (SDS, framed, no gate)", exemplars=_EXEMPLARS,
            exemplar_neighbours=0, overrides=_EXEMPLAR_SDS + (("sds_frame", "shape"),)),

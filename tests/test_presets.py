@@ -203,6 +203,16 @@ def test_every_row_that_skips_the_second_stage_names_a_stored_measurement():
 
     repo = Path(__file__).resolve().parents[1]
     skipping = {prior for (_, prior, _), row in PRESETS.items() if row.skip_second_stage}
-    assert skipping == {"tiny", "exemplar"} and skipping <= set(SKIP_EVIDENCE)
+    assert skipping == {"tiny"} and skipping <= set(SKIP_EVIDENCE)
     for prior in skipping:
         assert (repo / SKIP_EVIDENCE[prior]).is_file(), SKIP_EVIDENCE[prior]
+
+
+def test_exemplar_rows_structure_terms():
+    """The default prior's 3D row runs the SecondStage with the ground contact and symmetry and no SDS
+    (validation_sym_fast_3d.md, validation_sym_b_3d.md); every other row keeps the paper's: SDS at weight 1, neither term."""
+    three = PRESETS[("embedded", "exemplar", "3d")]
+    assert (three.w_sds, three.w_contact, three.w_symmetry, three.skip_second_stage) == (0.0, 1.0, 10.0, False)
+    for key, row in PRESETS.items():
+        if key not in {("embedded", "exemplar", "3d"), ("embedded", "exemplar", "2d")}:
+            assert (row.w_sds, row.w_contact, row.w_symmetry) == (1.0, 0.0, 0.0), key

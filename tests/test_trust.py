@@ -165,9 +165,10 @@ def test_the_preset_skip_applies_where_an_L_h_result_exists_and_says_why():
     assert off.stages == "first" and "validation" not in reason and "--skip-second-stage" in reason
 
 
-def test_cli_3d_embedded_default_is_the_L_h_result_until_asked_for_the_second_stage(tmp_path):
-    """As a user types it, on a 3D mesh of a category the prior knows: the default (embedded preset) says
-    why it runs no SecondStage, report.json records it and no SecondStage iteration ran;
+def test_cli_3d_defaults_as_a_user_types_it(tmp_path):
+    """As a user types it, on a 3D mesh of a category the priors know. The default prior's 3D row runs the SecondStage
+    with the ground contact and the source's mirror planes and no SDS (w_sds 0), and says so in report.json;
+    --w-sds 1 adds its framed SDS. The embedded DDPM's 3D row says why it runs no SecondStage, records it, and
     --no-skip-second-stage runs it."""
     import subprocess
     import sys
@@ -176,7 +177,7 @@ def test_cli_3d_embedded_default_is_the_L_h_result_until_asked_for_the_second_st
     from apap_mi.geometry import save_obj
     from conftest import sphere_mesh
 
-    m = sphere_mesh(1)
+    m = sphere_mesh(1)  # an ellipsoid: mirror symmetric in x and z
     save_obj(m, tmp_path / "mesh.obj")
     top, bottom = int(np.argmax(m.V[:, 1])), int(np.argmin(m.V[:, 1]))
     write_edit_json(Edit([top], m.V[[top]] + [0, 0.1, 0], [bottom], m.V[[bottom]]), m, tmp_path / "edit.json")
@@ -190,15 +191,21 @@ def test_cli_3d_embedded_default_is_the_L_h_result_until_asked_for_the_second_st
         return r, json.loads((tmp_path / out / "report.json").read_text())
 
     r, report = run(out="default")
+    assert "runs no SecondStage" not in r.stderr and report["safeguards"]["skip_reason"] is None
+    assert report["iterations"] == {"first": 5, "second": 3}
+    assert (report["config"]["w_sds"], report["config"]["w_contact"], report["config"]["w_symmetry"]) == (0.0, 1.0, 10.0)
+    assert report["edit"]["mirror_planes"] == ["x", "z"]
+    r, with_sds = run("--w-sds", "1", out="sds")
+    assert with_sds["iterations"] == {"first": 5, "second": 3} and with_sds["config"]["w_sds"] == 1.0
+    assert with_sds["config"]["sds_variant"] == "sds" and with_sds["config"]["sds_frame"] == "shape"
+    r, tiny = run("--prior", "tiny", out="tiny")
     assert "runs no SecondStage in 3D" in r.stderr and "--no-skip-second-stage" in r.stderr
-    assert report["safeguards"]["skipped_second_stage"] and "validation" in report["safeguards"]["skip_reason"]
-    assert report["iterations"] == {"first": 5, "second": 0}
-    r, asked = run("--no-skip-second-stage", out="asked")
+    assert tiny["safeguards"]["skipped_second_stage"] and "validation" in tiny["safeguards"]["skip_reason"]
+    assert tiny["iterations"] == {"first": 5, "second": 0}
+    r, asked = run("--prior", "tiny", "--no-skip-second-stage", out="asked")
     assert "runs no SecondStage" not in r.stderr and asked["safeguards"]["skip_reason"] is None
     assert asked["iterations"] == {"first": 5, "second": 3}
     assert asked["config"]["optimizer_second"] == "uniform_adam"  # the 3D row's rule where it is asked for
-    # the default prior's 3D row: framed SDS against the exemplars of the 3D rig's views
-    assert asked["config"]["sds_variant"] == "sds" and asked["config"]["sds_frame"] == "shape"
 
 
 def Edit_for(m):
