@@ -162,9 +162,9 @@ _EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0, sds_variant="sds", sds_draw
 # brought every result closer to the family than L_h alone (8 of 8) but farther from the intended shape on 5 of 8
 # (validation_exemplar_3d.md). With the ground contact (w_contact 1) and the source's mirror planes (w_symmetry 10:
 # 1 and 100 did worse, validation_sym_fast_3d.md) the SecondStage is closer than L_h alone to the intended shape on 6
-# of 8 and to the family on 8 of 8 without the SDS term, and on 5 (1 tie) and 8 with it (validation_sym_b_3d.md: better
-# means of family distance and GIQA, worse of Chamfer, five times the time). So the 3D row runs the SecondStage with
-# those two terms and w_sds 0 (no render); --w-sds 1 adds the prior's SDS.
+# of 8 and to the family on 8 of 8, with the SDS term or without it (validation_sym_b_3d.md; with it: better means of
+# family distance and GIQA, a worse one of Chamfer, five times the time). So the 3D row runs the SecondStage with those
+# two terms and w_sds 0 (no render); --w-sds 1 adds the prior's SDS.
 _EXEMPLAR_3D = dict(_EMBEDDED_3D, sds_variant="sds", sds_draws=1, sds_frame="shape", skip_second_stage=False, w_sds=0.0,
                     w_contact=1.0, w_symmetry=10.0)
 _EXEMPLAR_SOURCE = ("the embedded preset's SecondStage with SDS and framing, chosen on APAP-Synth validation edits with "
