@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -58,3 +59,17 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@functools.lru_cache(maxsize=1)
+def sample_lh_only():
+    """The shipped sample (apap-mi demo's table), its edit and its L_h-only result under the default prior: the
+    negative control of the SecondStage's structure terms, computed once per session."""
+    from apap_mi.commands.demo import sample_dir
+    from apap_mi.deform import DeformConfig, deform
+    from apap_mi.edit import read_edit_json
+    from apap_mi.geometry import load_mesh
+
+    mesh = load_mesh(sample_dir() / "mesh.obj")
+    edit = read_edit_json(sample_dir() / "edit.json", mesh)
+    return mesh, edit, deform(mesh, edit, DeformConfig(stages="first"), progress=False)

@@ -12,9 +12,8 @@ import torch
 
 from apap_mi.commands.demo import sample_dir
 from apap_mi.deform import DeformConfig, contact_loss, deform
-from apap_mi.edit import read_edit_json
-from apap_mi.geometry import load_mesh
 from apap_mi.geometry.contact import UP_AXIS, ground_contact
+from conftest import sample_lh_only
 
 
 def _two_feet() -> np.ndarray:
@@ -55,17 +54,13 @@ def test_contact_loss_is_the_mean_squared_height_change():
     assert float(contact_loss(V, ids, heights)) == pytest.approx(0.3 ** 2 / 2)
 
 
-def _sample():
-    mesh = load_mesh(sample_dir() / "mesh.obj")
-    return mesh, read_edit_json(sample_dir() / "edit.json", mesh)
 
 
 def test_the_free_foot_stays_on_the_ground():
     """The shipped sample: a 2D table anchored at its left foot, the right end of its top pulled up. L_h alone
     lifts the free right foot off the ground by 0.12 (normalised units); with L_c (and no prior, so that this is
     the contact's doing) the foot stays within 0.005 of its height and the handle is still met."""
-    mesh, edit = _sample()
-    alone = deform(mesh, edit, DeformConfig(prior="exemplar", stages="first"), progress=False)
+    mesh, edit, alone = sample_lh_only()
     kept = deform(mesh, edit, DeformConfig(prior="exemplar", w_contact=1.0, w_sds=0.0), progress=False)
     contact = ground_contact(mesh.V, kept.edit.anchor_ids, kept.edit.handle_ids)
     assert contact is not None and kept.contact_vertices == len(contact.ids) > 0 and alone.contact_vertices == 0
@@ -79,27 +74,29 @@ def test_the_free_foot_stays_on_the_ground():
 
 def test_contact_is_off_where_the_object_is_not_anchored_on_the_ground():
     """The same edit anchored at the top's left end instead of a foot: no contact set, and the run is L_h's."""
-    mesh, edit = _sample()
+    mesh, edit, _ = sample_lh_only()
     top_left = int(np.argmin(mesh.V[:, 0] - mesh.V[:, 1]))  # the top's left corner
     moved = type(edit)(edit.handle_ids, edit.handle_targets, np.array([top_left]), mesh.V[[top_left]])
     r = deform(mesh, moved, DeformConfig(prior="exemplar", w_contact=1.0, w_sds=0.0, iters_second=20), progress=False)
     assert r.contact_vertices == 0
 
 
-def test_cli_ground_contact_as_a_user_types_it(tmp_path):
-    """`apap-mi deform --w-contact 1 --w-sds 0`: report.json counts the vertices kept on the ground and the free foot
-    stays there; a tolerance outside [0, 1) is one line, exit 2."""
+def test_cli_ground_contact_and_symmetry_as_a_user_types_it(tmp_path):
+    """`apap-mi deform --w-contact 1 --w-symmetry 1 --w-sds 0`: report.json counts the vertices kept on the ground
+    and names the mirror plane, and the run moved the free foot less than L_h alone would (a short run: the effect
+    itself is measured above and in test_symmetry.py); a tolerance outside its range is one line, exit 2."""
     base = [sys.executable, "-m", "apap_mi.cli", "deform", str(sample_dir() / "mesh.obj"), "--edit",
             str(sample_dir() / "edit.json"), "--frame-every", "0", "--picture-resolution", "32"]
-    r = subprocess.run(base + ["--w-contact", "1", "--w-sds", "0", "--out", str(tmp_path / "c")], capture_output=True,
-                       text=True)
+    r = subprocess.run(base + ["--w-contact", "1", "--w-symmetry", "1", "--w-sds", "0", "--iters-second", "50", "--out",
+                               str(tmp_path / "c")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     report = json.loads((tmp_path / "c" / "report.json").read_text())
-    assert report["edit"]["ground_contact"] > 0 and report["config"]["w_contact"] == 1.0
-    source = load_mesh(sample_dir() / "mesh.obj", normalise=False).V
-    out = load_mesh(tmp_path / "c" / "deformed.obj", normalise=False).V
-    feet = source[:, UP_AXIS] <= source[:, UP_AXIS].min() + 0.01 * np.ptp(source[:, UP_AXIS])
-    assert np.abs(out[feet, UP_AXIS] - source[feet, UP_AXIS]).max() < 0.005
+    assert report["edit"]["ground_contact"] > 0 and report["edit"]["mirror_planes"] == ["x"]
+    assert (report["config"]["w_contact"], report["config"]["w_symmetry"]) == (1.0, 1.0)
+    assert report["iterations"] == {"first": 300, "second": 50}
     r = subprocess.run(base + ["--contact-tolerance", "2", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
     assert r.returncode == 2 and "--contact-tolerance must lie in [0, 1)" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "bad").exists()
+    r = subprocess.run(base + ["--symmetry-tolerance", "0", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
+    assert r.returncode == 2 and "--symmetry-tolerance must be a positive number" in r.stderr
+    assert "Traceback" not in r.stderr

@@ -213,6 +213,7 @@ def test_exemplar_rows_structure_terms():
     (validation_sym_fast_3d.md, validation_sym_b_3d.md); every other row keeps the paper's: SDS at weight 1, neither term."""
     three = PRESETS[("embedded", "exemplar", "3d")]
     assert (three.w_sds, three.w_contact, three.w_symmetry, three.skip_second_stage) == (0.0, 1.0, 10.0, False)
+    assert (three.sds_variant, three.sds_frame, three.sds_draws) == ("sds", "shape", 1)  # what --w-sds 1 adds
     for key, row in PRESETS.items():
         if key not in {("embedded", "exemplar", "3d"), ("embedded", "exemplar", "2d")}:
             assert (row.w_sds, row.w_contact, row.w_symmetry) == (1.0, 0.0, 0.0), key

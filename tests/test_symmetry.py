@@ -2,21 +2,14 @@
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
 
-from apap_mi.commands.demo import sample_dir
 from apap_mi.deform import DeformConfig, deform, symmetry_loss
-from apap_mi.edit import read_edit_json
-from apap_mi.geometry import load_mesh
 from apap_mi.geometry.contact import UP_AXIS
 from apap_mi.geometry.symmetry import mirror_planes
-from conftest import grid_mesh, sphere_mesh
+from conftest import grid_mesh, sample_lh_only, sphere_mesh
 
 
 def test_a_symmetric_grid_has_its_x_plane_and_a_lopsided_one_none():
@@ -66,28 +59,12 @@ def test_the_loss_is_zero_for_mirrored_edits_and_measures_lopsided_ones():
 def test_the_demo_table_top_rises_level():
     """The shipped sample's right top corner is pulled up: with L_sym (and the ground contact, and no prior) the top's
     left half rises with its right half (at x = -0.3 within 0.01 of x = 0.3), where L_h alone leaves it 0.05 lower."""
-    mesh = load_mesh(sample_dir() / "mesh.obj")
-    edit = read_edit_json(sample_dir() / "edit.json", mesh)
+    mesh, edit, alone = sample_lh_only()
     top = mesh.V[:, UP_AXIS] > mesh.V[:, UP_AXIS].max() - 1e-6
     left, right = (np.flatnonzero(top & (np.abs(mesh.V[:, 0] - x) < 0.03)) for x in (-0.3, 0.3))
-    alone = deform(mesh, edit, DeformConfig(prior="exemplar", stages="first"), progress=False)
     kept = deform(mesh, edit, DeformConfig(prior="exemplar", w_contact=1.0, w_symmetry=1.0, w_sds=0.0), progress=False)
     assert kept.mirror_planes == ("x",) and alone.mirror_planes == ()
     tilt = lambda r: r.mesh.V[right, UP_AXIS].mean() - r.mesh.V[left, UP_AXIS].mean()  # noqa: E731
     assert tilt(alone) > 0.03  # the negative control
     assert abs(tilt(kept)) < 0.01
     assert kept.handle_error_after < 0.01
-
-
-def test_cli_symmetry_as_a_user_types_it(tmp_path):
-    """`apap-mi deform --w-symmetry 1 --w-sds 0`: report.json names the plane; a tolerance of 0 is one line, exit 2."""
-    base = [sys.executable, "-m", "apap_mi.cli", "deform", str(sample_dir() / "mesh.obj"), "--edit",
-            str(sample_dir() / "edit.json"), "--frame-every", "0", "--picture-resolution", "32"]
-    r = subprocess.run(base + ["--w-symmetry", "1", "--w-sds", "0", "--iters-second", "50", "--out", str(tmp_path / "s")],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    report = json.loads((tmp_path / "s" / "report.json").read_text())
-    assert report["edit"]["mirror_planes"] == ["x"] and report["iterations"]["second"] == 50
-    r = subprocess.run(base + ["--symmetry-tolerance", "0", "--out", str(tmp_path / "bad")], capture_output=True, text=True)
-    assert r.returncode == 2 and "--symmetry-tolerance must be a positive number" in r.stderr
-    assert "Traceback" not in r.stderr

@@ -167,8 +167,8 @@ def test_the_preset_skip_applies_where_an_L_h_result_exists_and_says_why():
 
 def test_cli_3d_defaults_as_a_user_types_it(tmp_path):
     """As a user types it, on a 3D mesh of a category the priors know. The default prior's 3D row runs the SecondStage
-    with the ground contact and the source's mirror planes and no SDS (w_sds 0), and says so in report.json;
-    --w-sds 1 adds its framed SDS. The embedded DDPM's 3D row says why it runs no SecondStage, records it, and
+    with the ground contact and the source's mirror planes and no SDS (w_sds 0), and says so in report.json.
+    The embedded DDPM's 3D row says why it runs no SecondStage, records it, and
     --no-skip-second-stage runs it."""
     import subprocess
     import sys
@@ -195,9 +195,6 @@ def test_cli_3d_defaults_as_a_user_types_it(tmp_path):
     assert report["iterations"] == {"first": 5, "second": 3}
     assert (report["config"]["w_sds"], report["config"]["w_contact"], report["config"]["w_symmetry"]) == (0.0, 1.0, 10.0)
     assert report["edit"]["mirror_planes"] == ["x", "z"]
-    r, with_sds = run("--w-sds", "1", out="sds")
-    assert with_sds["iterations"] == {"first": 5, "second": 3} and with_sds["config"]["w_sds"] == 1.0
-    assert with_sds["config"]["sds_variant"] == "sds" and with_sds["config"]["sds_frame"] == "shape"
     r, tiny = run("--prior", "tiny", out="tiny")
     assert "runs no SecondStage in 3D" in r.stderr and "--no-skip-second-stage" in r.stderr
     assert tiny["safeguards"]["skipped_second_stage"] and "validation" in tiny["safeguards"]["skip_reason"]
