@@ -156,7 +156,11 @@ _EMBEDDED_SOURCE = ("paper's schedule; SecondStage chosen on APAP-Synth validati
 # and the exemplar prior's gap is large on every edit: gate_exemplar_sds.md). On 12 validation edits with the shipped
 # set's local Gaussian of 16 neighbours: better than L_h only on 8 by Chamfer and 10 by the family distance
 # (validation_exemplar_k16.md; t <= 0.25 tied it on the sum, 7 + 11, and t 0.5 stayed: validation_exemplar_k16_t025.md).
-_EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0, sds_variant="sds", sds_draws=1, sds_frame="shape")
+# Since then, the ground contact beside it (w_contact 1): on the same 12 validation edits better than L_h only on 7 by
+# Chamfer and 12 by the family distance (validation_sym_2d.md: the preset without it 8 + 10), with better means of
+# Chamfer and GIQA. With the mirror symmetry too (w 10, the 3D row's) it won 8 + 12, but the handles gave way: a mean
+# handle error of 0.0081 against 0.0028, and on the demo's table 0.057, its top levelled short of the handle.
+_EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0, sds_variant="sds", sds_draws=1, sds_frame="shape", w_contact=1.0)
 # In 3D the exemplar prior scores each render against the exemplars of the 3D rig's four views (the shipped set has
 # both rigs; ExemplarPrior.for_rig); its SDS step is the 2D one: one draw, framed. Alone, on 8 validation 3D edits it
 # brought every result closer to the family than L_h alone (8 of 8) but farther from the intended shape on 5 of 8
@@ -168,8 +172,9 @@ _EXEMPLAR_2D = dict(_EMBEDDED_2D, min_prior_gap=0.0, sds_variant="sds", sds_draw
 _EXEMPLAR_3D = dict(_EMBEDDED_3D, sds_variant="sds", sds_draws=1, sds_frame="shape", skip_second_stage=False, w_sds=0.0,
                     w_contact=1.0, w_symmetry=10.0)
 _EXEMPLAR_SOURCE = ("the embedded preset's SecondStage with SDS and framing, chosen on APAP-Synth validation edits with "
-                    "the exemplar prior (experiments/results/validation_exemplar_k16.md; in 3D, the ground contact and "
-                    "symmetry without SDS: validation_sym_fast_3d.md, validation_sym_b_3d.md)")
+                    "the exemplar prior (experiments/results/validation_exemplar_k16.md, with the ground contact: "
+                    "validation_sym_2d.md; in 3D, the ground contact and symmetry without SDS: validation_sym_fast_3d.md, "
+                    "validation_sym_b_3d.md)")
 
 PRESETS: dict[tuple[str, str, str], Preset] = {
     ("paper", "sd", "2d"): Preset(resolution=512, **_PAPER_2D),

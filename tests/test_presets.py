@@ -210,10 +210,13 @@ def test_every_row_that_skips_the_second_stage_names_a_stored_measurement():
 
 def test_exemplar_rows_structure_terms():
     """The default prior's 3D row runs the SecondStage with the ground contact and symmetry and no SDS
-    (validation_sym_fast_3d.md, validation_sym_b_3d.md); every other row keeps the paper's: SDS at weight 1, neither term."""
+    (validation_sym_fast_3d.md, validation_sym_b_3d.md), its 2D row SDS with the ground contact (validation_sym_2d.md);
+    every other row keeps the paper's: SDS at weight 1, neither term."""
     three = PRESETS[("embedded", "exemplar", "3d")]
     assert (three.w_sds, three.w_contact, three.w_symmetry, three.skip_second_stage) == (0.0, 1.0, 10.0, False)
     assert (three.sds_variant, three.sds_frame, three.sds_draws) == ("sds", "shape", 1)  # what --w-sds 1 adds
+    two = PRESETS[("embedded", "exemplar", "2d")]  # validation_sym_2d.md: SDS with the ground contact
+    assert (two.w_sds, two.w_contact, two.w_symmetry, two.skip_second_stage) == (1.0, 1.0, 0.0, False)
     for key, row in PRESETS.items():
         if key not in {("embedded", "exemplar", "3d"), ("embedded", "exemplar", "2d")}:
             assert (row.w_sds, row.w_contact, row.w_symmetry) == (1.0, 0.0, 0.0), key
