@@ -2,13 +2,15 @@
 
     J <- J_0
     FirstStage:  M iterations   J <- Adam(J, grad_J  w_h L_h(V*(J)))
-    SecondStage: N iterations   J <- Adam(J, grad_J (w_h L_h(V*(J)) + w_sds L_SDS(R(V*(J), C_i)) + w_c L_c(V*(J))))
+    SecondStage: N iterations   J <- Adam(J, grad_J (w_h L_h(V*(J)) + w_sds L_SDS(R(V*(J), C_i))
+                                                     + w_c L_c(V*(J)) + w_sym L_sym(V*(J))))
 
 with V*(J) the anchored Poisson solve of Eqn. 4 (:class:`apap_mi.geometry.PoissonSystem`), R the
 Mitsuba renderer (:class:`apap_mi.render.Renderer`) and L_SDS from an image prior
 (:mod:`apap_mi.prior`), instance-adapted with LoRA on renders of the source beforehand. L_c, the
-ground contact (:mod:`apap_mi.geometry.contact`; w_c = ``config.w_contact``, 0 in the paper), keeps the
-feet of an object anchored on the ground on it.
+ground contact (:mod:`apap_mi.geometry.contact`; w_c = ``config.w_contact``), keeps the feet of an object
+anchored on the ground on it; L_sym (:mod:`apap_mi.geometry.symmetry`; w_sym = ``config.w_symmetry``) keeps
+the source's mirror planes. Both are 0 in the paper.
 """
 
 from __future__ import annotations
@@ -32,9 +34,9 @@ from apap_mi.edit import Edit
 from apap_mi.errors import UserError
 from apap_mi.geometry.contact import UP_AXIS, GroundContact, ground_contact
 from apap_mi.geometry.mesh import Mesh, drop_small_components
-from apap_mi.geometry.symmetry import Reflection, mirror_planes
 from apap_mi.geometry.operators import flatten_jacobians, jacobians
 from apap_mi.geometry.poisson import PoissonSystem, RestrictedSolve
+from apap_mi.geometry.symmetry import Reflection, mirror_planes
 from apap_mi.metrics import handle_error
 from apap_mi.options import TURNING_INITS
 from apap_mi.optim import make_optimizer
@@ -96,7 +98,7 @@ def contact_loss(V: torch.Tensor, contact_ids: torch.Tensor, heights: torch.Tens
     return ((V[contact_ids, UP_AXIS] - heights) ** 2).mean()
 
 
-def symmetry_loss(V: torch.Tensor, V_source: torch.Tensor, planes: list[tuple[int, torch.Tensor]]) -> torch.Tensor:
+def symmetry_loss(V: torch.Tensor, V_source: torch.Tensor, planes) -> torch.Tensor:
     """L_sym = sum over the source's mirror planes (axis, pi) of mean over v of ||D_v - S D_pi(v) - 2 delta n||^2, with
     D = V - V_source, S the reflection's linear part and delta the plane's shift, at its minimiser
     (:mod:`apap_mi.geometry.symmetry`)."""
@@ -268,6 +270,10 @@ class Problem:
     """``contact.heights`` as a tensor."""
     symmetry: tuple[Reflection, ...] = ()
     """The source's mirror planes that the SecondStage keeps (``config.w_symmetry`` > 0), or none."""
+    mirrors: tuple[tuple[int, torch.Tensor], ...] = ()
+    """``symmetry`` as (axis, pi as a tensor) pairs, for :func:`symmetry_loss`."""
+    V_source: torch.Tensor | None = None
+    """``mesh.V`` as a tensor, where ``symmetry`` needs it."""
 
 
 @dataclass
@@ -301,6 +307,8 @@ def build_problem(mesh: Mesh, edit: Edit, config: DeformConfig) -> Problem:
     if config.runs_second_stage and config.w_symmetry:
         symmetry = tuple(mirror_planes(mesh.V, mesh.F, config.symmetry_tolerance, planar=mesh.is_planar))
     return Problem(mesh=mesh, edit=edit, edit_used=used, system=system, symmetry=symmetry,
+                   mirrors=tuple((r.axis, torch.as_tensor(r.mirror, device=device)) for r in symmetry),
+                   V_source=as_tensor(mesh.V) if symmetry else None,
                    handle_ids=torch.as_tensor(used.handle_ids, device=device),
                    T_h=as_tensor(used.handle_targets), T_a=as_tensor(used.anchor_targets),
                    handle_solve=system.restricted(used.handle_ids), contact=contact,
@@ -366,8 +374,8 @@ def _resumed_timer(state: _State, stage: int) -> tuple["_Timer", float]:
 
 def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, timer,
                need_V: bool = True) -> tuple[torch.Tensor | None, float, float]:
-    """One Adam step of w_h L_h + w_sds L_SDS (+ w_c L_c in the SecondStage) on J; returns (V before the step,
-    L_h, L_SDS).
+    """One Adam step of w_h L_h + w_sds L_SDS (+ w_c L_c + w_sym L_sym in the SecondStage) on J; returns (V before
+    the step, L_h, L_SDS).
 
     With L_h alone only K_h V is solved for (``problem.handle_solve``); V is then solved (no graph)
     only where ``need_V`` asks for it, else returned as None."""
@@ -387,9 +395,7 @@ def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, t
     if contact:
         loss = loss + config.w_contact * contact_loss(V, p.contact_ids, p.contact_heights)
     if mirrored:
-        V0 = torch.as_tensor(p.mesh.V, dtype=V.dtype, device=V.device)
-        planes = [(r.axis, torch.as_tensor(r.mirror, device=V.device)) for r in p.symmetry]
-        loss = loss + config.w_symmetry * symmetry_loss(V, V0, planes)
+        loss = loss + config.w_symmetry * symmetry_loss(V, p.V_source, p.mirrors)
     opt.zero_grad(set_to_none=True)
     with timer("backward"):
         loss.backward()

@@ -491,7 +491,7 @@ def test_shaded_look_shows_the_prior_the_shape_of_a_plain_mesh(tmp_path):
 
         prior.sds_loss = recording
         cfg = DeformConfig(iters_first=0, iters_second=2, lora_steps=1, resolution=32, spp=2, look=look,
-                           picture_resolution=32, frame_every=0, skip_second_stage=False)
+                           picture_resolution=32, frame_every=0, skip_second_stage=False, w_sds=1.0)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             deform(m, e, cfg, prior=prior, out_dir=tmp_path / look, progress=False)
