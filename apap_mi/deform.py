@@ -32,11 +32,11 @@ import torch
 from apap_mi.config import DeformConfig, prepare_edit  # noqa: F401  (this module's API: deform(mesh, edit, DeformConfig(...)))
 from apap_mi.edit import Edit
 from apap_mi.errors import UserError
-from apap_mi.geometry.contact import UP_AXIS, GroundContact, ground_contact
+from apap_mi.geometry.contact import UP_AXIS, ground_contact
 from apap_mi.geometry.mesh import Mesh, drop_small_components
 from apap_mi.geometry.operators import flatten_jacobians, jacobians
 from apap_mi.geometry.poisson import PoissonSystem, RestrictedSolve
-from apap_mi.geometry.symmetry import Reflection, mirror_planes
+from apap_mi.geometry.symmetry import mirror_planes
 from apap_mi.metrics import handle_error
 from apap_mi.options import TURNING_INITS
 from apap_mi.optim import make_optimizer
@@ -262,18 +262,21 @@ class Problem:
     handle_solve: RestrictedSolve | None = None
     """K_h V* without a full solve (:meth:`PoissonSystem.restricted`), for the FirstStage, whose loss
     reads nothing else; None where it would not fit in memory (then the full solve)."""
-    contact: GroundContact | None = None
-    """The SecondStage's ground contact (``config.w_contact`` > 0 and an anchor on the ground), or None."""
     contact_ids: torch.Tensor | None = None
-    """``contact.ids`` as a tensor."""
+    """The SecondStage's ground contact (:func:`apap_mi.geometry.contact.ground_contact`: ``config.w_contact`` > 0
+    and an anchor on the ground) as vertex indices, or None."""
     contact_heights: torch.Tensor | None = None
-    """``contact.heights`` as a tensor."""
-    symmetry: tuple[Reflection, ...] = ()
-    """The source's mirror planes that the SecondStage keeps (``config.w_symmetry`` > 0), or none."""
+    """Their source heights."""
     mirrors: tuple[tuple[int, torch.Tensor], ...] = ()
-    """``symmetry`` as (axis, pi as a tensor) pairs, for :func:`symmetry_loss`."""
+    """The source's mirror planes the SecondStage keeps (:func:`apap_mi.geometry.symmetry.mirror_planes`:
+    ``config.w_symmetry`` > 0) as (axis, pi) pairs, for :func:`symmetry_loss`; none where off or absent."""
     V_source: torch.Tensor | None = None
-    """``mesh.V`` as a tensor, where ``symmetry`` needs it."""
+    """``mesh.V`` as a tensor, where ``mirrors`` needs it."""
+
+    @property
+    def structure_terms(self) -> bool:
+        """The SecondStage has a ground contact or a mirror plane to keep (terms on the full V)."""
+        return self.contact_ids is not None or bool(self.mirrors)
 
 
 @dataclass
@@ -306,12 +309,12 @@ def build_problem(mesh: Mesh, edit: Edit, config: DeformConfig) -> Problem:
     symmetry = ()
     if config.runs_second_stage and config.w_symmetry:
         symmetry = tuple(mirror_planes(mesh.V, mesh.F, config.symmetry_tolerance, planar=mesh.is_planar))
-    return Problem(mesh=mesh, edit=edit, edit_used=used, system=system, symmetry=symmetry,
+    return Problem(mesh=mesh, edit=edit, edit_used=used, system=system,
                    mirrors=tuple((r.axis, torch.as_tensor(r.mirror, device=device)) for r in symmetry),
                    V_source=as_tensor(mesh.V) if symmetry else None,
                    handle_ids=torch.as_tensor(used.handle_ids, device=device),
                    T_h=as_tensor(used.handle_targets), T_a=as_tensor(used.anchor_targets),
-                   handle_solve=system.restricted(used.handle_ids), contact=contact,
+                   handle_solve=system.restricted(used.handle_ids),
                    contact_ids=torch.as_tensor(contact.ids, device=device) if contact is not None else None,
                    contact_heights=as_tensor(contact.heights) if contact is not None else None)
 
@@ -381,10 +384,9 @@ def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, t
     only where ``need_V`` asks for it, else returned as None."""
     p, config = run.problem, run.config
     gen = _iteration_generator(config.seed, stage, it)
-    contact = stage == 2 and p.contact is not None
-    mirrored = stage == 2 and bool(p.symmetry)
+    structure = stage == 2 and p.structure_terms
     with timer("solve"):
-        if sds_term is None and not (contact or mirrored) and p.handle_solve is not None:
+        if sds_term is None and not structure and p.handle_solve is not None:
             V = None
             L_h = handle_loss(p.handle_solve.solve(J, p.T_a), None, p.T_h)
         else:
@@ -392,9 +394,9 @@ def _iteration(run: _Run, stage: int, it: int, J: torch.Tensor, opt, sds_term, t
             L_h = handle_loss(V, p.handle_ids, p.T_h)
     L_sds = sds_term(V, it, gen, timer) if sds_term is not None else torch.zeros((), dtype=L_h.dtype)
     loss = config.w_h * L_h + config.w_sds * L_sds
-    if contact:
+    if structure and p.contact_ids is not None:
         loss = loss + config.w_contact * contact_loss(V, p.contact_ids, p.contact_heights)
-    if mirrored:
+    if structure and p.mirrors:
         loss = loss + config.w_symmetry * symmetry_loss(V, p.V_source, p.mirrors)
     opt.zero_grad(set_to_none=True)
     with timer("backward"):
@@ -735,8 +737,7 @@ def optimise(run: _Run, state: _State, sds_term, gate=None) -> GateResult | None
         _run_stage(run, 1, run.config.iters_first, state, None)
         state.stage, state.iteration, state.optimizer = 2, 0, None
     decision = None
-    second = sds_term is not None or (run.config.runs_second_stage and (run.problem.contact is not None
-                                                                         or bool(run.problem.symmetry)))
+    second = sds_term is not None or (run.config.runs_second_stage and run.problem.structure_terms)
     if second and state.stage == 2:
         if state.J_first is None:
             state.J_first = state.J.detach().clone()
@@ -840,8 +841,9 @@ def _result(problem: Problem, config: DeformConfig, state: _State, safeguards: S
                   history=state.history, seconds=state.seconds,
                   handle_error_before=handle_error(problem.mesh.V, edit.handle_ids, edit.handle_targets),
                   handle_error_after=handle_error(V, edit.handle_ids, edit.handle_targets),
-                  contact_vertices=len(problem.contact.ids) if problem.contact is not None and config.runs_second_stage else 0,
-                  mirror_planes=tuple("xyz"[r.axis] for r in problem.symmetry) if config.runs_second_stage else (),
+                  contact_vertices=len(problem.contact_ids) if problem.contact_ids is not None and config.runs_second_stage
+                  else 0,
+                  mirror_planes=tuple("xyz"[axis] for axis, _ in problem.mirrors) if config.runs_second_stage else (),
                   safeguards=safeguards if safeguards is not None else Safeguards())
 
 
